@@ -1,0 +1,90 @@
+"""Run one function over independent work units (logs, shards) serially, in processes, or as Ray tasks.
+
+Results come back in input order whatever the backend, so outputs do not depend on ``workers``. A unit that raises
+is reported as a failure for that unit only; the others proceed.
+"""
+
+from __future__ import annotations
+
+import traceback
+from collections.abc import Callable, Sequence
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from dataclasses import dataclass
+from typing import Any, Generic, Literal, TypeVar
+
+from pipeline.common import progress
+
+T = TypeVar("T")
+R = TypeVar("R")
+
+Backend = Literal["serial", "process", "ray"]
+
+
+@dataclass(frozen=True)
+class UnitResult(Generic[R]):
+    """Outcome of one unit: ``value`` when ``ok``, otherwise ``error`` (a one-line reason) and ``trace``."""
+
+    index: int
+    ok: bool
+    value: R | None = None
+    error: str = ""
+    trace: str = ""
+
+
+def _run_one(fn: Callable[[T], R], index: int, item: T) -> UnitResult[R]:
+    try:
+        return UnitResult(index=index, ok=True, value=fn(item))
+    except Exception as e:  # noqa: BLE001 - one bad unit must never abort the run
+        return UnitResult(index=index, ok=False, error=f"{type(e).__name__}: {e}", trace=traceback.format_exc())
+
+
+def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, backend: Backend | None = None,
+              desc: str = "", unit: str = "unit") -> list[UnitResult[R]]:
+    """Apply ``fn`` to every item; ``workers=0`` (or 1) runs inline, which is what tests and debugging use.
+
+    ``fn`` must be a module-level function (picklable) for the process and Ray backends.
+    """
+    if backend is None:
+        backend = "process" if workers > 1 else "serial"
+    n = len(items)
+    results: list[UnitResult[R] | None] = [None] * n
+    if backend == "serial" or n <= 1 and backend != "ray":
+        for i, item in enumerate(progress(items, total=n, desc=desc, unit=unit)):
+            results[i] = _run_one(fn, i, item)
+    elif backend == "process":
+        import multiprocessing as mp
+
+        ctx = mp.get_context("spawn")
+        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as ex:
+            futs = {ex.submit(_run_one, fn, i, item): i for i, item in enumerate(items)}
+            for fut in progress(as_completed(futs), total=n, desc=desc, unit=unit):
+                i = futs[fut]
+                try:
+                    results[i] = fut.result()
+                except Exception as e:  # noqa: BLE001 - a crashed worker process
+                    results[i] = UnitResult(index=i, ok=False, error=f"worker crashed: {e}")
+    elif backend == "ray":
+        try:
+            import ray
+        except ImportError:
+            raise RuntimeError("--backend ray needs the 'ray' extra: pip install 'dawam[ray]'") from None
+        if not ray.is_initialized():
+            ray.init(num_cpus=max(1, workers) if workers else None, include_dashboard=False, log_to_driver=False)
+        remote = ray.remote(_run_one)
+        refs = [remote.remote(fn, i, item) for i, item in enumerate(items)]
+        pending = list(refs)
+        bar = progress(range(n), total=n, desc=desc, unit=unit)
+        it = iter(bar)
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            for ref in done:
+                r = ray.get(ref)
+                results[r.index] = r
+                next(it, None)
+    else:
+        raise ValueError(f"unknown backend {backend!r}; choose serial, process or ray")
+    return [r for r in results if r is not None]
+
+
+def summarize_failures(results: Sequence[UnitResult[Any]], names: Sequence[str]) -> list[dict[str, str]]:
+    return [{"input": str(names[r.index]), "reason": r.error} for r in results if not r.ok]
