@@ -1,0 +1,242 @@
+"""``dawam-pipeline``: driving logs → scene shards → bank, labels, hard negatives and inspection.
+
+Every subcommand loads a validated config (TOML via ``--config`` and/or flags; unknown keys are rejected) and calls
+one library function. Run ``dawam-pipeline STAGE --help`` for every flag.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import Any
+
+from pipeline.config import ConfigError, add_config_args, load_config, overrides_from_args
+
+
+def _config_arg(p: argparse.ArgumentParser, table: str) -> None:
+    p.add_argument("--config", type=Path, default=None,
+                   help=f"TOML config file (keys at top level or in a [{table}] table); flags override it")
+
+
+def _load(cls: type, args: argparse.Namespace, table: str, extra: dict[str, Any] | None = None) -> Any:
+    ov = overrides_from_args(args, cls)
+    ov.update(extra or {})
+    return load_config(cls, args.config, ov, table=table)
+
+
+# -- subcommands -------------------------------------------------------------------------------------------------
+
+
+def _cmd_synth(args: argparse.Namespace) -> int:
+    from pipeline.synth import SynthConfig, run_synth
+
+    cfg = _load(SynthConfig, args, "synth")
+    run_synth(args.out, num_logs=args.logs, seed=args.seed, cfg=cfg, workers=args.workers)
+    return 0
+
+
+def _cmd_import_av2(args: argparse.Namespace) -> int:
+    from pipeline.av2_stage import run_import_av2
+
+    summary = run_import_av2(args.log_dirs, args.out, render_camera=not args.no_camera, workers=args.workers,
+                             force=args.force)
+    return 0 if summary["counts"]["logs_written"] else 1
+
+
+def _cmd_convert(args: argparse.Namespace) -> int:
+    from pipeline.convert import ConvertConfig, run_convert
+
+    extra: dict[str, Any] = {}
+    if args.split:
+        extra["splits"] = tuple(args.split)
+    scene_ov = {k: v for k, v in (("stride_s", args.stride_s), ("max_agents", args.max_agents)) if v is not None}
+    if scene_ov:
+        extra["scenes"] = scene_ov
+    cfg = _load(ConvertConfig, args, "convert", extra)
+    man = run_convert(args.logs, args.out, cfg)
+    return 0 if man["counts"]["logs_converted"] else 1
+
+
+def _cmd_info(args: argparse.Namespace) -> int:
+    from pipeline.info import describe
+
+    print(describe(args.dir))
+    return 0
+
+
+def _cmd_score_scene(args: argparse.Namespace) -> int:
+    import numpy as np
+
+    from pipeline.pdm import score_scene_file
+
+    cands = np.load(args.candidates, allow_pickle=False) if args.candidates else None
+    labels = score_scene_file(args.scene, cands, args.mode, args.out)
+    print(f"score-scene: {len(labels.pdms)} candidates, mean PDMS {float(np.mean(labels.pdms)):.4f} -> {args.out}")
+    return 0
+
+
+def _cmd_label(args: argparse.Namespace) -> int:
+    from pipeline.label_stage import LabelStageConfig, run_label
+
+    cfg = _load(LabelStageConfig, args, "label")
+    man = run_label(args.shards, args.vocab, args.out, cfg)
+    return 0 if man["counts"]["shards_labelled"] else 1
+
+
+def _cmd_build_bank(args: argparse.Namespace) -> int:
+    from pipeline.bank_stage import BuildBankConfig, run_build_bank
+
+    cfg = _load(BuildBankConfig, args, "build_bank")
+    run_build_bank(args.shards, args.out, cfg)
+    return 0
+
+
+def _cmd_mine(args: argparse.Namespace) -> int:
+    from pipeline.mine import MineConfig, run_mine
+
+    cfg = _load(MineConfig, args, "mine")
+    man = run_mine(args.shards, args.bank, args.out, cfg)
+    return 0 if man["counts"].get("shards_mined", 0) else 1
+
+
+def _cmd_inspect(args: argparse.Namespace) -> int:
+    from pipeline.inspection import InspectConfig, run_inspect
+
+    cfg = _load(InspectConfig, args, "inspect")
+    run_inspect(args.neg_dir, args.out, cfg, scene=args.scene)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="dawam-pipeline", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    sub = ap.add_subparsers(dest="command", required=True, metavar="STAGE")
+
+    def add(name: str, help_text: str) -> argparse.ArgumentParser:
+        return sub.add_parser(name, help=help_text, description=help_text,
+                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+
+    # synth
+    p = add("synth", "Write deterministic synthetic driving logs (MCAP, layout v1) with a rendered front camera.")
+    p.add_argument("--out", type=Path, required=True, help="output directory for the .mcap logs")
+    p.add_argument("--logs", type=int, default=8, help="number of logs")
+    p.add_argument("--seed", type=int, default=0, help="seed: same seed, identical bytes")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (0 = inline)")
+    _config_arg(p, "synth")
+    try:
+        from pipeline.synth import SynthConfig
+
+        add_config_args(p, SynthConfig)
+    except ImportError:
+        pass
+    p.set_defaults(func=_cmd_synth)
+
+    # import-av2
+    p = add("import-av2", "Convert Argoverse 2 sensor logs into layout-v1 MCAP logs (needs the 'av2' extra).")
+    p.add_argument("log_dirs", nargs="+", type=Path, help="AV2 log directories (or a folder of them)")
+    p.add_argument("--out", type=Path, required=True, help="output directory for the .mcap logs")
+    p.add_argument("--no-camera", action="store_true", help="do not render a front camera when a log has none")
+    p.add_argument("--workers", type=int, default=0, help="worker processes (0 = inline)")
+    p.add_argument("--force", action="store_true", help="rewrite logs that already exist")
+    p.set_defaults(func=_cmd_import_av2)
+
+    # convert
+    from pipeline.convert import ConvertConfig
+
+    p = add("convert", "Cut MCAP logs into scenes and write WebDataset-layout tar shards (one per log).")
+    p.add_argument("logs", nargs="+", type=Path, help=".mcap files or directories containing them")
+    p.add_argument("--out", type=Path, required=True, help="shard directory")
+    p.add_argument("--split", action="append", metavar="NAME=GLOB",
+                   help="assign logs whose file name matches GLOB to split NAME (repeatable, first match wins)")
+    p.add_argument("--stride-s", type=float, default=None, help="seconds between scene t0s (default 0.5)")
+    p.add_argument("--max-agents", type=int, default=None, help="agent slots per scene (default 128)")
+    _config_arg(p, "convert")
+    add_config_args(p, ConvertConfig, skip=("splits",))
+    p.set_defaults(func=_cmd_convert)
+
+    # info
+    p = add("info", "Summarise a stage output directory: counts, splits, sizes, per-log table, rejected inputs.")
+    p.add_argument("dir", type=Path, help="an output directory with a manifest.json")
+    p.set_defaults(func=_cmd_info)
+
+    # build-bank
+    p = add("build-bank", "Collect expert futures into a trajectory bank and cluster k-means vocabularies.")
+    p.add_argument("shards", nargs="+", type=Path, help="shard directories")
+    p.add_argument("--out", type=Path, required=True, help="bank directory")
+    _config_arg(p, "build_bank")
+    try:
+        from pipeline.bank_stage import BuildBankConfig
+
+        add_config_args(p, BuildBankConfig)
+    except ImportError:
+        pass
+    p.set_defaults(func=_cmd_build_bank)
+
+    # label
+    p = add("label", "Label a trajectory set (K×8×3 .npy) in every scene with NAVSIM PDM factors.")
+    p.add_argument("shards", type=Path, help="shard directory")
+    p.add_argument("--vocab", type=Path, required=True, help="K×8×3 .npy trajectories (e.g. BANK/vocab_4096.npy)")
+    p.add_argument("--out", type=Path, required=True, help="label directory")
+    _config_arg(p, "label")
+    try:
+        from pipeline.label_stage import LabelStageConfig
+
+        add_config_args(p, LabelStageConfig)
+    except ImportError:
+        pass
+    p.set_defaults(func=_cmd_label)
+
+    # score-scene
+    p = add("score-scene", "Label candidates of one plain-array scene (.npz, NAVSIM golden format).")
+    p.add_argument("scene", type=Path, help="scene .npz (docs/formats.md)")
+    p.add_argument("--candidates", type=Path, default=None, help="K×8×3 .npy (default: the scene's 'candidates')")
+    p.add_argument("--mode", choices=["v1", "v2"], default="v1", help="v1 = PDMS (NAVSIM v1.1), v2 = EPDMS")
+    p.add_argument("--out", type=Path, required=True, help="output .npz, one array per label")
+    p.set_defaults(func=_cmd_score_scene)
+
+    # mine
+    p = add("mine", "Mine expert-proximate unsafe hard negatives from a trajectory bank.")
+    p.add_argument("shards", type=Path, help="shard directory")
+    p.add_argument("--bank", type=Path, required=True, help="bank directory (from build-bank)")
+    p.add_argument("--out", type=Path, required=True, help="negatives directory")
+    _config_arg(p, "mine")
+    try:
+        from pipeline.mine import MineConfig
+
+        add_config_args(p, MineConfig)
+    except ImportError:
+        pass
+    p.set_defaults(func=_cmd_mine)
+
+    # inspect
+    p = add("inspect", "Draw mined negatives: BEV PNGs, an HTML gallery with charts, or an MCAP for Foxglove.")
+    p.add_argument("neg_dir", type=Path, help="negatives directory (from mine)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--scene", default=None, help="one scene id (default: a gallery over all scenes)")
+    _config_arg(p, "inspect")
+    try:
+        from pipeline.inspection import InspectConfig
+
+        add_config_args(p, InspectConfig)
+    except ImportError:
+        pass
+    p.set_defaults(func=_cmd_inspect)
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, FileNotFoundError, ValueError) as e:
+        print(f"dawam-pipeline {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"dawam-pipeline {args.command}: interrupted (rerun the same command to resume)", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

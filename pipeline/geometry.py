@@ -1,0 +1,127 @@
+"""Pure, vectorised 2-D geometry helpers (array in, array out; metres and radians).
+
+Poses are ``(..., 3)`` arrays ``x, y, yaw``. ``a_from_b`` transforms map coordinates in frame ``b`` to frame ``a``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def wrap_angle(yaw_rad: np.ndarray) -> np.ndarray:
+    """Wrap to [-pi, pi)."""
+    return (np.asarray(yaw_rad) + np.pi) % (2.0 * np.pi) - np.pi
+
+
+def rotation_2d(yaw_rad: np.ndarray) -> np.ndarray:
+    """(..., 2, 2) rotation matrices."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
+
+
+def to_local_xy(xy: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
+    """Express world points ``(..., 2)`` in the frame whose pose in the world is ``origin_xyyaw`` (3,)."""
+    c, s = np.cos(origin_xyyaw[2]), np.sin(origin_xyyaw[2])
+    d = np.asarray(xy, np.float64) - origin_xyyaw[:2]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
+
+
+def to_world_xy(xy_local: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
+    """Inverse of :func:`to_local_xy`."""
+    c, s = np.cos(origin_xyyaw[2]), np.sin(origin_xyyaw[2])
+    x, y = xy_local[..., 0], xy_local[..., 1]
+    return np.stack([c * x - s * y + origin_xyyaw[0], s * x + c * y + origin_xyyaw[1]], -1)
+
+
+def to_local_poses(poses: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
+    """World poses ``(..., 3)`` → poses in the local frame of ``origin_xyyaw``."""
+    out = np.empty_like(np.asarray(poses, np.float64))
+    out[..., :2] = to_local_xy(poses[..., :2], origin_xyyaw)
+    out[..., 2] = wrap_angle(poses[..., 2] - origin_xyyaw[2])
+    return out
+
+
+def to_world_poses(poses_local: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
+    out = np.empty_like(np.asarray(poses_local, np.float64))
+    out[..., :2] = to_world_xy(poses_local[..., :2], origin_xyyaw)
+    out[..., 2] = wrap_angle(poses_local[..., 2] + origin_xyyaw[2])
+    return out
+
+
+def rotate_vectors(v: np.ndarray, yaw_rad: float | np.ndarray) -> np.ndarray:
+    """Rotate vectors ``(..., 2)`` by ``yaw_rad``."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+    return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
+
+
+def points_in_polygon(points_xy: np.ndarray, ring_xy: np.ndarray) -> np.ndarray:
+    """Strict-interior even-odd test of points ``(P, 2)`` against one open ring ``(n, 2)`` → (P,) bool.
+
+    Points on an edge count as outside (NAVSIM/shapely ``contains`` semantics for the routing use here).
+    """
+    p = np.asarray(points_xy, np.float64)
+    a = np.asarray(ring_xy, np.float64)
+    b = np.roll(a, -1, axis=0)
+    px, py = p[:, None, 0], p[:, None, 1]
+    ax, ay, bx, by = a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1]
+    cond = (ay > py) != (by > py)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
+    inside = np.logical_xor.reduce(cond & (px < x_cross), axis=1)
+    # on-edge detection: collinear and within the segment's bounding box
+    cross = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
+    seg_len = np.hypot(bx - ax, by - ay)
+    on_line = np.abs(cross) <= 1e-9 * np.maximum(seg_len, 1.0)
+    within = (np.minimum(ax, bx) - 1e-12 <= px) & (px <= np.maximum(ax, bx) + 1e-12) & \
+             (np.minimum(ay, by) - 1e-12 <= py) & (py <= np.maximum(ay, by) + 1e-12)
+    on_edge = np.any(on_line & within, axis=1)
+    return inside & ~on_edge
+
+
+def polyline_arclength(xy: np.ndarray) -> np.ndarray:
+    """Cumulative arc length ``(n,)`` of a polyline ``(n, 2)``, starting at 0."""
+    if len(xy) == 0:
+        return np.zeros(0)
+    return np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
+
+
+def resample_polyline(xy: np.ndarray, spacing_m: float) -> np.ndarray:
+    """Resample a polyline at (about) uniform arc-length spacing, keeping both end points."""
+    s = polyline_arclength(xy)
+    if len(xy) < 2 or s[-1] <= 0:
+        return np.asarray(xy, np.float64).copy()
+    n = max(2, int(np.ceil(s[-1] / spacing_m)) + 1)
+    t = np.linspace(0.0, s[-1], n)
+    return np.stack([np.interp(t, s, xy[:, 0]), np.interp(t, s, xy[:, 1])], -1)
+
+
+def polyline_headings(xy: np.ndarray) -> np.ndarray:
+    """Heading of each vertex of a polyline (forward difference, last repeats)."""
+    if len(xy) < 2:
+        return np.zeros(len(xy))
+    d = np.diff(xy, axis=0)
+    h = np.arctan2(d[:, 1], d[:, 0])
+    return np.concatenate([h, h[-1:]])
+
+
+def project_to_polyline(points_xy: np.ndarray, line_xy: np.ndarray) -> np.ndarray:
+    """Arc-length position ``(P,)`` of the closest point on the polyline for each point."""
+    a, b = line_xy[:-1], line_xy[1:]
+    s0 = polyline_arclength(line_xy)[:-1]
+    ab = b - a
+    L2 = np.maximum(np.sum(ab * ab, -1), 1e-12)
+    ap = points_xy[:, None, :] - a[None]
+    t = np.clip(np.sum(ap * ab[None], -1) / L2, 0.0, 1.0)
+    closest = a[None] + t[..., None] * ab[None]
+    d2 = np.sum((points_xy[:, None, :] - closest) ** 2, -1)
+    j = np.argmin(d2, axis=1)
+    return s0[j] + t[np.arange(len(points_xy)), j] * np.sqrt(L2[j])
+
+
+def interp_poses(t_src: np.ndarray, poses_src: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
+    """Linear interpolation of poses ``(T, 3)`` (yaw unwrapped) at times ``t_dst`` (clamped at the ends)."""
+    yaw = np.unwrap(poses_src[:, 2])
+    out = np.stack([np.interp(t_dst, t_src, poses_src[:, 0]), np.interp(t_dst, t_src, poses_src[:, 1]),
+                    np.interp(t_dst, t_src, yaw)], -1)
+    out[:, 2] = wrap_angle(out[:, 2])
+    return out
