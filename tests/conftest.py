@@ -89,3 +89,22 @@ def make_straight_log(duration_s: float = 8.0, speed_mps: float = 8.0, log_id: s
 @pytest.fixture
 def straight_log() -> LogSegment:
     return make_straight_log()
+
+
+def write_shard_dir(root: Path, logs: list[LogSegment], splits: dict[str, str] | None = None) -> Path:
+    """A shard directory as `convert` writes it (manifest + shards), built in-process without MCAP."""
+    from pipeline.common import write_manifest
+    from pipeline.scenes import cut_scenes
+    from pipeline.shard import write_shard
+
+    shards = []
+    for log in logs:
+        split = (splits or {}).get(log.log_id, "train")
+        scenes, _ = cut_scenes(log, split=split)
+        rel = f"shards/{split}/{log.log_id}.tar"
+        write_shard(root / rel, scenes)
+        shards.append({"file": rel, "split": split, "log_id": log.log_id, "num_scenes": len(scenes),
+                       "scene_ids": [s.obs.scene_id for s in scenes]})
+    write_manifest(root, stage="convert", config={}, inputs={}, counts={"scenes": sum(s["num_scenes"] for s in shards)},
+                   extra={"shards": shards})
+    return root

@@ -11,7 +11,7 @@ import torch
 from pipeline.scenes import SceneConfig, cut_scenes
 from pipeline.shard import SceneDataset, ShardError, iter_shard, load_index, write_shard
 from pipeline.types import AGENT_FRAMES, FUTURE_POSES, HISTORY_STEPS, EgoCol, Observation, Scene
-from tests.conftest import make_straight_log
+from tests.conftest import make_straight_log, write_shard_dir
 
 
 def test_cut_scenes_counts_and_frames(straight_log):
@@ -65,20 +65,7 @@ def _assert_scene_equal(a: Scene, b: Scene) -> None:
 
 
 def _shard_dir(tmp_path, logs):
-    """A minimal shard directory (what convert writes), built without MCAP."""
-    import json
-
-    from pipeline.common import write_manifest
-
-    shards = []
-    for log in logs:
-        scenes, _ = cut_scenes(log)
-        rel = f"shards/train/{log.log_id}.tar"
-        write_shard(tmp_path / rel, scenes)
-        shards.append({"file": rel, "split": "train", "log_id": log.log_id, "num_scenes": len(scenes),
-                       "scene_ids": [s.obs.scene_id for s in scenes]})
-    write_manifest(tmp_path, stage="convert", config={}, inputs={}, counts={}, extra={"shards": shards})
-    return tmp_path, json
+    return write_shard_dir(tmp_path, logs), None
 
 
 def test_dataset_random_access_and_workers(tmp_path):

@@ -1,0 +1,83 @@
+"""TrainConfig: composes the model, loss, data and optimisation configs of ``dawam train``."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Literal
+
+from dawam.losses import LossConfig
+from dawam.model.config import ModelConfig
+from pipeline.config import field_help
+
+
+@dataclass(frozen=True, kw_only=True)
+class DataConfig:
+    """Where the training data lives (outputs of the pipeline stages)."""
+
+    shards: str = field_help("shard directory (convert)", default="")
+    vocab: str = field_help("vocabulary .npy (build-bank), K×8×3", default="")
+    labels: str = field_help("label directory of that vocabulary (label); empty = label online in the loader",
+                             default="")
+    negatives: str = field_help("hard-negative directory (mine); empty = none", default="")
+    train_split: str = field_help("split to train on", default="train")
+    val_split: str = field_help("split for validation PDMS", default="val")
+    max_negatives: int = field_help("hard-negative slots per scene", default=16)
+    num_workers: int = field_help("DataLoader worker processes", default=0)
+    val_max_scenes: int = field_help("scenes used per validation (0 = all)", default=0)
+
+    def __post_init__(self) -> None:
+        if self.max_negatives < 0 or self.num_workers < 0 or self.val_max_scenes < 0:
+            raise ValueError("max_negatives, num_workers and val_max_scenes must be >= 0")
+
+
+@dataclass(frozen=True, kw_only=True)
+class OptimConfig:
+    """AdamW with linear warmup then cosine decay."""
+
+    lr: float = field_help("peak learning rate", default=3e-4)
+    min_lr_ratio: float = field_help("final lr as a fraction of the peak", default=0.1)
+    weight_decay: float = field_help("AdamW weight decay (not on norms, biases, embeddings)", default=0.01)
+    warmup_steps: int = field_help("linear warmup steps", default=20)
+    max_steps: int = field_help("optimiser steps (takes precedence over epochs when > 0)", default=0)
+    epochs: int = field_help("epochs over the training split (used when max_steps = 0)", default=10)
+    batch_size: int = field_help("scenes per step per process", default=8)
+    grad_clip: float = field_help("global gradient-norm clip (0 = off)", default=1.0)
+    betas: tuple[float, float] = field_help("AdamW betas", default=(0.9, 0.95))
+
+    def __post_init__(self) -> None:
+        if self.lr <= 0 or self.batch_size < 1:
+            raise ValueError("lr must be > 0 and batch_size >= 1")
+        if self.max_steps <= 0 and self.epochs <= 0:
+            raise ValueError("set max_steps > 0 or epochs > 0")
+
+
+@dataclass(frozen=True, kw_only=True)
+class TrainConfig:
+    """Everything ``dawam train`` needs; the resolved config is stored with every checkpoint."""
+
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    out_dir: str = field_help("run directory (checkpoints, metrics.jsonl, config)", default="runs/dawam")
+    seed: int = field_help("the one seed of the run (data order, init, dropout)", default=0)
+    precision: Literal["auto", "fp32", "bf16"] = field_help("bf16 autocast on CUDA with auto; fp32 on CPU",
+                                                            default="auto")
+    device: str = field_help("cpu, cuda, or auto", default="auto")
+    log_every: int = field_help("log one line every N steps", default=10)
+    val_every: int = field_help("validation PDMS every N steps (0 = only at the end)", default=0)
+    ckpt_every: int = field_help("checkpoint every N steps (0 = only at the end)", default=0)
+    keep_last: int = field_help("checkpoints to keep (the best is always kept)", default=3)
+    deterministic: bool = field_help("deterministic algorithms (bitwise-reproducible on CPU)", default=True)
+    hard_negatives: Literal["on", "off"] = field_help("append mined hard negatives to the candidates (paper's "
+                                                      "control; 'off' also sets loss.hard_negatives)", default="on")
+    train_candidates: Literal["topk", "topk_plus_nearest"] = field_help(
+        "training candidates: the proposal module's top N, or top N-1 plus the vocabulary entry nearest the expert "
+        "(keeps an expert-matched candidate close to the expert while proposals are still poor)",
+        default="topk_plus_nearest")
+    threads: int = field_help("torch intra-op threads on CPU (0 = torch default)", default=0)
+
+    def __post_init__(self) -> None:
+        for k in ("log_every", "val_every", "ckpt_every", "keep_last"):
+            if getattr(self, k) < 0:
+                raise ValueError(f"{k} must be >= 0")

@@ -1,0 +1,120 @@
+"""Training/evaluation samples: shards + vocabulary labels + mined hard negatives → tensors.
+
+Each sample holds the observation features (the only thing the online path sees), and the targets: the future
+frame, the expert, the vocabulary's labels in this scene (for looking up the labels of the proposals the model picks)
+and the scene's hard negatives with their labels. When no label directory is given, the vocabulary is labelled
+online inside the DataLoader worker with the label stage's public function.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dawam.features import decode_frame, observation_features
+from pipeline.shard import SceneDataset
+
+
+def label_columns(factors: tuple[str, ...]) -> tuple[str, ...]:
+    """Model label columns: factors in model order, then the utility (PDMS)."""
+    return tuple(factors) + ("PDMS",)
+
+
+def select_columns(labels: np.ndarray, have: list[str], want: tuple[str, ...], where: str = "") -> np.ndarray:
+    """Pick columns by name from a (..., len(have)) label array."""
+    missing = [w for w in want if w not in have]
+    if missing:
+        raise ValueError(f"{where}: label columns {missing} not available (have {have})")
+    return labels[..., [have.index(w) for w in want]]
+
+
+@dataclass(frozen=True)
+class DataPaths:
+    shards: Path
+    vocab: Path
+    labels: Path | None = None
+    negatives: Path | None = None
+
+
+class PlanningDataset(torch.utils.data.Dataset):
+    """One item per scene of ``split``; safe in multi-worker DataLoaders (files open lazily per worker)."""
+
+    def __init__(self, paths: DataPaths, split: str | None, *, image_hw: tuple[int, int],
+                 factors: tuple[str, ...], max_negatives: int = 16, with_targets: bool = True,
+                 label_mode: str = "v1"):
+        self.paths = paths
+        self.scenes = SceneDataset(paths.shards, split)
+        if len(self.scenes) == 0:
+            raise ValueError(f"{paths.shards}: no scenes in split {split!r}")
+        self.vocab = np.load(paths.vocab, allow_pickle=False).astype(np.float32)
+        if self.vocab.ndim != 3 or self.vocab.shape[2] != 3:
+            raise ValueError(f"{paths.vocab}: expected a K×8×3 vocabulary, got {self.vocab.shape}")
+        self.image_hw = image_hw
+        self.columns = label_columns(factors)
+        self.max_negatives = max_negatives
+        self.with_targets = with_targets
+        self.label_mode = label_mode
+        self._labels: Any = None
+        self._negatives: Any = None
+
+    def __len__(self) -> int:
+        return len(self.scenes)
+
+    def _label_table(self) -> Any:
+        if self._labels is None and self.paths.labels is not None:
+            from pipeline.label_stage import LabelTable
+
+            self._labels = LabelTable(self.paths.labels)
+        return self._labels
+
+    def _negative_table(self) -> Any:
+        if self._negatives is None and self.paths.negatives is not None:
+            from pipeline.mine import NegativeTable
+
+            self._negatives = NegativeTable(self.paths.negatives)
+        return self._negatives
+
+    def vocab_labels(self, scene: Any) -> np.ndarray:
+        """(K, F+1) labels of the vocabulary in this scene, model column order."""
+        table = self._label_table()
+        sid = scene.obs.scene_id
+        if table is not None and sid in table:
+            return select_columns(table.vocab_labels(sid), table.columns, self.columns, sid)
+        from pipeline.label_stage import label_scenes
+        from pipeline.pdm import LabelCol
+
+        vocab, _ = label_scenes([scene], self.vocab.astype(np.float64), self.label_mode)
+        return select_columns(vocab[0], [c.name for c in LabelCol], self.columns, sid)
+
+    def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if not self.with_targets:
+            obs = self.scenes.observation(i)
+            out = observation_features(obs, self.image_hw)
+            out["index"] = torch.tensor(i)
+            return out
+        scene = self.scenes[i]
+        out = observation_features(scene.obs, self.image_hw)
+        out["index"] = torch.tensor(i)
+        out["future_frame"] = torch.from_numpy(decode_frame(scene.future_jpeg, self.image_hw, scene.scene_id))
+        out["expert"] = torch.from_numpy(np.asarray(scene.expert_future, np.float32))
+        out["vocab_labels"] = torch.from_numpy(self.vocab_labels(scene).astype(np.float32))
+        h = self.max_negatives
+        neg_poses = np.zeros((h, 8, 3), np.float32)
+        neg_labels = np.zeros((h, len(self.columns)), np.float32)
+        neg_valid = np.zeros(h, bool)
+        table = self._negative_table()
+        if table is not None and h > 0:
+            poses, labels, cols = table.get(scene.obs.scene_id)
+            n = min(h, len(poses))
+            if n:
+                neg_poses[:n] = poses[:n]
+                neg_labels[:n] = select_columns(labels[:n], cols, self.columns, scene.scene_id)
+                neg_valid[:n] = True
+        out["neg_poses"] = torch.from_numpy(neg_poses)
+        out["neg_labels"] = torch.from_numpy(neg_labels)
+        out["neg_valid"] = torch.from_numpy(neg_valid)
+        return out

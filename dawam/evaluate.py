@@ -1,0 +1,129 @@
+"""Closed-form evaluation as NAVSIM does it (non-reactive): plan each scene, score the plan with the label stage's
+PDM scorer, and compare with baselines on the same scenes: constant velocity, the expert (upper bound) and the
+oracle-best vocabulary entry."""
+
+from __future__ import annotations
+
+import csv
+import io
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from dawam.batch import ModelInput
+from dawam.features import observation_features
+from pipeline.shard import SceneDataset
+from pipeline.types import FUTURE_DT_S, FUTURE_POSES, EgoStatusCol, Observation
+
+TABLE_COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
+METHODS = ("dawam", "constant_velocity", "expert", "oracle_vocab")
+
+
+def constant_velocity_trajectory(obs: Observation) -> np.ndarray:
+    """NAVSIM's constant-velocity baseline: straight ahead at the t0 speed, (8, 3) in the t0 rear-axle frame."""
+    v = float(np.hypot(obs.ego_status[EgoStatusCol.VX], obs.ego_status[EgoStatusCol.VY]))
+    t = FUTURE_DT_S * np.arange(1, FUTURE_POSES + 1)
+    return np.stack([v * t, np.zeros_like(t), np.zeros_like(t)], -1)
+
+
+def batch_inputs(observations: list[Observation], image_hw: tuple[int, int]) -> ModelInput:
+    feats = [observation_features(o, image_hw) for o in observations]
+    return ModelInput(frames=torch.stack([f["frames"] for f in feats]),
+                      ego_status=torch.stack([f["ego_status"] for f in feats]),
+                      command=torch.stack([f["command"] for f in feats]))
+
+
+@dataclass
+class EvalResult:
+    """Per-method mean factors (×100) and per-scene rows."""
+
+    table: dict[str, dict[str, float]]
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    num_scenes: int = 0
+    plan_latency_ms: float = 0.0
+
+    def format_table(self) -> str:
+        head = f"{'method':<20}" + "".join(f"{c:>8}" for c in TABLE_COLUMNS)
+        lines = [head, "-" * len(head)]
+        for m, vals in self.table.items():
+            lines.append(f"{m:<20}" + "".join(f"{vals[c]:>8.1f}" for c in TABLE_COLUMNS))
+        lines.append(f"({self.num_scenes} scenes; factors and PDMS ×100, mean over scenes)")
+        return "\n".join(lines)
+
+    def csv_text(self) -> str:
+        buf = io.StringIO()
+        if self.rows:
+            w = csv.DictWriter(buf, fieldnames=list(self.rows[0].keys()))
+            w.writeheader()
+            w.writerows(self.rows)
+        return buf.getvalue()
+
+
+def _label_columns() -> dict[str, int]:
+    from pipeline.pdm import LabelCol
+
+    return {c.name: int(c) for c in LabelCol}
+
+
+@torch.no_grad()
+def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | None, vocab: np.ndarray, *,
+             image_hw: tuple[int, int], num_candidates: int | None = None, batch_size: int = 16,
+             device: str = "cpu", max_scenes: int | None = None, label_table: Any = None, mode: str = "v1",
+             baselines: bool = True) -> EvalResult:
+    """Plan and score every scene of ``split`` (or the first ``max_scenes``)."""
+    from pipeline.pdm import build_context, score
+
+    ds = SceneDataset(shard_dir, split)
+    n = len(ds) if max_scenes is None else min(len(ds), max_scenes)
+    if n == 0:
+        raise ValueError(f"{shard_dir}: no scenes in split {split!r}")
+    cols = _label_columns()
+    methods = ("dawam",) if model is not None else ()
+    if baselines:
+        methods += METHODS[1:]
+    sums = {m: np.zeros(len(TABLE_COLUMNS)) for m in methods}
+    rows: list[dict[str, Any]] = []
+    plan_time, plan_count = 0.0, 0
+    vocab64 = np.asarray(vocab, np.float64)
+    for start in range(0, n, batch_size):
+        idx = list(range(start, min(n, start + batch_size)))
+        scenes = [ds[i] for i in idx]
+        plans = None
+        if model is not None:
+            inp = batch_inputs([s.obs for s in scenes], image_hw).to(device)
+            t0 = time.perf_counter()
+            out = model.plan(inp, k=num_candidates)
+            plan_time += time.perf_counter() - t0
+            plan_count += len(idx)
+            plans = out.trajectory.float().cpu().numpy()
+        for b, scene in enumerate(scenes):
+            ctx = build_context(scene.world, ego=scene.ego_spec, mode=mode)
+            trajs = []
+            if plans is not None:
+                trajs.append(plans[b].astype(np.float64))
+            if baselines:
+                trajs.append(constant_velocity_trajectory(scene.obs))
+                trajs.append(np.asarray(scene.expert_future, np.float64))
+                if label_table is not None and scene.scene_id in label_table:
+                    vl = label_table.vocab_labels(scene.scene_id)
+                    best = int(np.argmax(vl[:, label_table.columns.index("PDMS")]))
+                else:
+                    vl = score(ctx, vocab64).matrix(np.float64)
+                    best = int(np.argmax(vl[:, cols["PDMS"]]))
+                trajs.append(vocab64[best])
+            lab = score(ctx, np.stack(trajs)).matrix(np.float64)
+            row: dict[str, Any] = {"scene_id": scene.scene_id}
+            for m, vals in zip(methods, lab):
+                picked = np.array([vals[cols[c]] for c in TABLE_COLUMNS])
+                sums[m] += picked
+                for c, v in zip(TABLE_COLUMNS, picked):
+                    row[f"{m}.{c}"] = round(float(v), 6)
+            rows.append(row)
+    ds.close()
+    table = {m: {c: float(100.0 * v / n) for c, v in zip(TABLE_COLUMNS, sums[m])} for m in methods}
+    return EvalResult(table=table, rows=rows, num_scenes=n,
+                      plan_latency_ms=1000.0 * plan_time / max(plan_count, 1))
