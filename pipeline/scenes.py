@@ -6,6 +6,7 @@ and transforms into its t0 rear-axle frame.
 
 from __future__ import annotations
 
+import dataclasses
 from collections import Counter
 from dataclasses import dataclass
 
@@ -85,6 +86,9 @@ class _LogTables:
     lane_polys: list[np.ndarray]
     lane_bbox: np.ndarray  # (L, 4) xmin, ymin, xmax, ymax
     lane_heading_at: list[np.ndarray]
+    lane_of_pose: np.ndarray  # (T,) lane index containing each ego pose (-1 none), computed once per log
+    map_bbox: np.ndarray  # (M, 4) bounding boxes of the label-layer polygons
+    lane_center_bbox: np.ndarray  # (L, 4) bounding boxes of lane centerlines
 
 
 def _causal_diff(t_s: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -131,12 +135,28 @@ def _log_tables(log: LogSegment) -> _LogTables:
     lane_polys = [lane.polygon_xy() for lane in log.map.lanes]
     lane_bbox = np.array([[p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()] for p in lane_polys]) \
         if lane_polys else np.zeros((0, 4))
-    return _LogTables(
+    tab = _LogTables(
         t_s=t_s, poses=poses, vel_ego=vel, acc_ego=acc, yaw_rate=yaw_rate, track_ids=ids.astype(str),
         track_types=types.astype(str), ann_t_s=(ag.time_ns - t_ref) / NS, track_state=state, track_valid=valid,
         lane_polys=lane_polys, lane_bbox=lane_bbox,
         lane_heading_at=[polyline_headings(lane.center_xy) for lane in log.map.lanes],
+        lane_of_pose=np.zeros(0, np.int64), map_bbox=_bboxes([xy for _, _, xy in _map_polygons(log)]),
+        lane_center_bbox=_bboxes([lane.center_xy for lane in log.map.lanes]),
     )
+    return dataclasses.replace(tab, lane_of_pose=np.array(_lane_of_points(log, tab, poses), np.int64))
+
+
+def _bboxes(rings: list[np.ndarray]) -> np.ndarray:
+    if not rings:
+        return np.zeros((0, 4))
+    return np.array([[r[:, 0].min(), r[:, 1].min(), r[:, 0].max(), r[:, 1].max()] for r in rings])
+
+
+def _near(bbox: np.ndarray, center: np.ndarray, radius_m: float) -> np.ndarray:
+    """(M,) bool: bounding boxes within ``radius_m`` of ``center``."""
+    dx = np.maximum(0.0, np.maximum(bbox[:, 0] - center[0], center[0] - bbox[:, 2]))
+    dy = np.maximum(0.0, np.maximum(bbox[:, 1] - center[1], center[1] - bbox[:, 3]))
+    return np.hypot(dx, dy) <= radius_m
 
 
 def _interp_rows(t_src: np.ndarray, values: np.ndarray, t_dst: np.ndarray) -> np.ndarray:
@@ -196,8 +216,8 @@ def _lane_of_points(log: LogSegment, tab: _LogTables, poses: np.ndarray) -> list
     return out
 
 
-def _route(log: LogSegment, tab: _LogTables, path_poses: np.ndarray, cfg: SceneConfig
-           ) -> tuple[list[str], np.ndarray]:
+def _route(log: LogSegment, tab: _LogTables, path_poses: np.ndarray, cfg: SceneConfig,
+           lane_idx: list[int] | None = None) -> tuple[list[str], np.ndarray]:
     """Route lane ids and a route centerline (world frame, (C, 3)) from where the expert drives.
 
     The centerline follows the centerlines of the lanes the expert occupies (in order), switching lanes where the
@@ -205,7 +225,8 @@ def _route(log: LogSegment, tab: _LogTables, path_poses: np.ndarray, cfg: SceneC
     direction are added to the route ids (NAVSIM's route roadblocks hold them too).
     """
     lanes = log.map.lanes
-    lane_idx = _lane_of_points(log, tab, path_poses)
+    if lane_idx is None:
+        lane_idx = _lane_of_points(log, tab, path_poses)
     seq: list[tuple[int, int, int]] = []  # (lane, first point, last point)
     for i, j in enumerate(lane_idx):
         if j < 0:
@@ -376,17 +397,18 @@ def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: Sc
         types[:n] = tab.track_types[cand]
     # map around the ego
     r = cfg.map_radius_m
-    kept = [(layer, pid, xy) for layer, pid, xy in map_polys if _ring_near(xy, origin[:2], r)]
-    rings = [to_local_xy(xy, origin) for _, _, xy in kept]
-    offsets = np.concatenate([[0], np.cumsum([len(x) for x in rings])]).astype(np.int64)
-    poly_xy = np.concatenate(rings, 0) if rings else np.zeros((0, 2))
+    near = _near(tab.map_bbox, origin[:2], r)
+    kept = [mp for mp, ok in zip(map_polys, near) if ok]
+    offsets = np.concatenate([[0], np.cumsum([len(k[2]) for k in kept])]).astype(np.int64)
+    poly_xy = to_local_xy(np.concatenate([k[2] for k in kept], 0), origin) if kept else np.zeros((0, 2))
     # route from the expert's path over the rest of the log (but at least the 4 s future)
-    path = tab.poses[(tab.t_s >= t0 - 1.0) & (tab.t_s <= t0 + 10.0)]
-    route_ids, centerline_w = _route(log, tab, path, cfg)
+    sel = (tab.t_s >= t0 - 1.0) & (tab.t_s <= t0 + 10.0)
+    route_ids, centerline_w = _route(log, tab, tab.poses[sel], cfg, tab.lane_of_pose[sel].tolist())
     centerline = to_local_poses(centerline_w, origin)
-    lanes_near = [lane for lane in log.map.lanes if _ring_near(lane.center_xy, origin[:2], r)]
-    lc = [to_local_xy(lane.center_xy, origin) for lane in lanes_near]
-    lc_off = np.concatenate([[0], np.cumsum([len(x) for x in lc])]).astype(np.int64)
+    lanes_near = [lane for lane, ok in zip(log.map.lanes, _near(tab.lane_center_bbox, origin[:2], r)) if ok]
+    lc_off = np.concatenate([[0], np.cumsum([len(lane.center_xy) for lane in lanes_near])]).astype(np.int64)
+    lc_xy = to_local_xy(np.concatenate([lane.center_xy for lane in lanes_near], 0), origin) if lanes_near \
+        else np.zeros((0, 2))
     world = PlainScene(
         ego=np.array([0.0, 0.0, 0.0, hist[-1, 3], hist[-1, 4], hist[-1, 5], hist[-1, 6]]),
         agent_tokens=tokens,
@@ -416,17 +438,10 @@ def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: Sc
         future_jpeg=log.image_jpeg[fut_cam],
         world=world,
         world_from_scene=origin,
-        lane_center_xy=np.concatenate(lc, 0) if lc else np.zeros((0, 2)),
+        lane_center_xy=lc_xy,
         lane_center_offsets=lc_off,
         lane_center_id=np.array([lane.lane_id for lane in lanes_near], dtype=str) if lanes_near
         else np.zeros(0, "<U1"),
         ego_spec=log.ego,
         split=split,
     )
-
-
-def _ring_near(xy: np.ndarray, center: np.ndarray, radius_m: float) -> bool:
-    """Bounding box of the ring within ``radius_m`` of ``center``."""
-    lo, hi = xy.min(0), xy.max(0)
-    d = np.maximum(0.0, np.maximum(lo - center, center - hi))
-    return bool(np.hypot(d[0], d[1]) <= radius_m)

@@ -2,7 +2,7 @@
 
 Per scene ``<key>`` (see :func:`pipeline.scenes.scene_key`) a shard holds, in this order:
 
-* ``<key>.npz``: uncompressed, fixed-shape arrays (agents padded to ``max_agents`` with masks; map ragged with
+* ``<key>.npz``: zlib-compressed, fixed-shape arrays (agents padded to ``max_agents`` with masks; map ragged with
   offsets); no pickle;
 * ``<key>.json``: ids, times, split, ego dimensions, format version;
 * ``<key>.cam_f0_m05.jpg`` and ``<key>.cam_f0_t0.jpg``: the model's input frames (t0-0.5 s, t0), never re-encoded;
@@ -19,6 +19,7 @@ import io
 import json
 import os
 import tarfile
+import zipfile
 from collections.abc import Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,7 +34,7 @@ SHARD_FORMAT_VERSION: Final[int] = 1
 MEMBERS: Final[tuple[str, ...]] = ("npz", "json", "cam_f0_m05.jpg", "cam_f0_t0.jpg", "cam_f0_p05.jpg")
 M_NPZ, M_JSON, M_CAM0, M_CAM1, M_FUTURE = range(len(MEMBERS))
 
-_OBS_ARRAYS = ("ego_history", "ego_status")
+_FLOAT32_WORLD = ("agent_states", "map_poly_xy", "centerline")
 
 
 class ShardError(ValueError):
@@ -54,10 +55,9 @@ def encode_scene(scene: Scene) -> list[bytes]:
         "lane_center_id": scene.lane_center_id,
     }
     for k, v in scene.world.to_arrays().items():
-        arrays[f"world.{k}"] = v
-    buf = io.BytesIO()
-    # np.savez writes zip entries with a fixed timestamp, so the bytes are deterministic.
-    np.savez(buf, **arrays)
+        # float32 in the scene frame keeps ~1e-5 m resolution within the 100 m map radius
+        arrays[f"world.{k}"] = v.astype(np.float32) if k in _FLOAT32_WORLD else v
+    buf = _npz_bytes(arrays)
     meta = {
         "format_version": SHARD_FORMAT_VERSION,
         "scene_id": scene.obs.scene_id,
@@ -75,6 +75,20 @@ def encode_scene(scene: Scene) -> list[bytes]:
     }
     js = json.dumps(meta, sort_keys=True).encode()
     return [buf.getvalue(), js, scene.obs.camera_jpegs[0], scene.obs.camera_jpegs[1], scene.future_jpeg]
+
+
+def _npz_bytes(arrays: dict[str, np.ndarray]) -> io.BytesIO:
+    """An .npz (zip of .npy members) with fast deflate: padded agent slots are mostly zeros. Entries carry a fixed
+    timestamp and zlib is deterministic, so identical scenes give identical bytes; ``np.load`` reads it."""
+    buf = io.BytesIO()
+    with zipfile.ZipFile(buf, "w", compression=zipfile.ZIP_DEFLATED, compresslevel=1) as zf:
+        for name, arr in arrays.items():
+            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+            info.compress_type = zipfile.ZIP_DEFLATED
+            member = io.BytesIO()
+            np.lib.format.write_array(member, np.asanyarray(arr), allow_pickle=False)
+            zf.writestr(info, member.getvalue(), compresslevel=1)
+    return buf
 
 
 def _load_npz(data: bytes, where: str) -> dict[str, np.ndarray]:

@@ -60,7 +60,10 @@ def _assert_scene_equal(a: Scene, b: Scene) -> None:
     np.testing.assert_array_equal(a.obs.ego_history, b.obs.ego_history)
     np.testing.assert_array_equal(a.expert_future, b.expert_future)
     for k in a.world.KEYS:
-        np.testing.assert_array_equal(getattr(a.world, k), getattr(b.world, k), err_msg=k)
+        want = getattr(a.world, k)
+        if k in ("agent_states", "map_poly_xy", "centerline"):  # stored as float32 in the scene frame
+            want = want.astype(np.float32).astype(np.float64)
+        np.testing.assert_array_equal(want, getattr(b.world, k), err_msg=k)
     assert a.ego_spec == b.ego_spec
 
 
