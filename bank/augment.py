@@ -128,7 +128,8 @@ def perturb_longitudinal(poses: np.ndarray, scales: Any) -> np.ndarray:
     seg = np.hypot(*np.moveaxis(np.diff(xy, axis=-2), -1, 0))  # (..., T)
     s = np.concatenate([np.zeros(p.shape[:-2] + (1,)), np.cumsum(seg, axis=-1)], axis=-1)  # (..., T+1)
     target = sc[..., None] * s[..., 1:]  # (..., T)
-    # j = number of vertices 1..T strictly before the target: target lies on segment (j, j+1], or past the end if j == T.
+    # j = number of vertices 1..T strictly before the target: the target lies on segment (j, j+1], past the end
+    # if j == T.
     j = (s[..., None, 1:] < target[..., :, None]).sum(axis=-1)  # (..., T)
     jc = np.minimum(j, t - 1)
     s0 = np.take_along_axis(s, jc, axis=-1)

@@ -75,9 +75,24 @@ class TrainConfig:
         "training candidates: the proposal module's top N, or top N-1 plus the vocabulary entry nearest the expert "
         "(keeps an expert-matched candidate close to the expert while proposals are still poor)",
         default="topk_plus_nearest")
+    negatives: Literal["mined", "online"] = field_help(
+        "hard negatives anchored at the expert from the mining stage (paper), or mined online around the model's "
+        "own top proposals from the precomputed vocabulary labels (authors' code)", default="mined")
+    online_anchors: int = field_help("online negatives: top proposals used as anchors", default=8)
+    online_neighbours: int = field_help("online negatives: nearest vocabulary entries searched per anchor",
+                                        default=16)
+    online_pdms_gap: float = field_help("online negatives: a neighbour qualifies when its PDMS is this much below "
+                                        "its anchor's", default=0.2)
+    init_from: str = field_help("initialise the model from this checkpoint (folder, or run dir → best) before "
+                                "training; used for the scorer-only second stage", default="")
+    trainable: Literal["all", "scorer"] = field_help(
+        "'scorer' freezes encoder, predictor and proposal module and fine-tunes only the scorer and its heads "
+        "(the authors' optional second stage)", default="all")
     threads: int = field_help("torch intra-op threads on CPU (0 = torch default)", default=0)
 
     def __post_init__(self) -> None:
+        if self.online_anchors < 1 or self.online_neighbours < 1:
+            raise ValueError("online_anchors and online_neighbours must be >= 1")
         for k in ("log_every", "val_every", "ckpt_every", "keep_last"):
             if getattr(self, k) < 0:
                 raise ValueError(f"{k} must be >= 0")

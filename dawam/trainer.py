@@ -48,10 +48,12 @@ def load_vocab(path: str | Path) -> np.ndarray:
 class _TrainForward(nn.Module):
     """Encode → propose → (labels, negatives) → score, inside one forward so DDP sees every parameter use."""
 
-    def __init__(self, model: DAWAM, cfg: TrainConfig):
+    def __init__(self, model: DAWAM, cfg: TrainConfig, vocab_neighbours: torch.Tensor | None = None):
         super().__init__()
         self.model = model
         self.cfg = cfg
+        # (V, k) nearest vocabulary entries of each entry (ADE), for online hard negatives
+        self.register_buffer("vocab_neighbours", vocab_neighbours, persistent=False)
 
     def forward(self, inp: ModelInput, batch: dict[str, torch.Tensor]) -> tuple[Any, TrainTargets, torch.Tensor]:
         m, cfg = self.model, self.cfg
@@ -72,17 +74,53 @@ class _TrainForward(nn.Module):
                               idx[..., None].expand(-1, -1, batch["vocab_labels"].shape[-1]))
         valid = torch.ones(idx.shape, dtype=torch.bool, device=idx.device)
         is_neg = torch.zeros_like(valid)
-        if cfg.hard_negatives == "on" and batch["neg_poses"].shape[1] > 0:
-            cands = torch.cat([cands, batch["neg_poses"]], 1)
-            labels = torch.cat([labels, batch["neg_labels"]], 1)
-            valid = torch.cat([valid, batch["neg_valid"]], 1)
-            is_neg = torch.cat([is_neg, batch["neg_valid"]], 1)
+        if cfg.hard_negatives == "on":
+            if cfg.negatives == "online":
+                neg_poses, neg_labels, neg_valid = self._online_negatives(idx, batch["vocab_labels"])
+            else:
+                neg_poses, neg_labels, neg_valid = batch["neg_poses"], batch["neg_labels"], batch["neg_valid"]
+            if neg_poses.shape[1] > 0:
+                cands = torch.cat([cands, neg_poses], 1)
+                labels = torch.cat([labels, neg_labels], 1)
+                valid = torch.cat([valid, neg_valid], 1)
+                is_neg = torch.cat([is_neg, neg_valid], 1)
         targets = TrainTargets(future_frame=batch["future_frame"], candidates=cands, candidate_valid=valid,
                                is_negative=is_neg, labels=labels, expert=expert)
         i_exp = match_expert(cands, expert, valid, is_neg, cfg.loss.expert_match)
         out = m.score(enc, cands, valid, future_frame=batch["future_frame"], expert_index=i_exp)
         out.proposal_logits = prop.logits
         return out, targets, i_exp
+
+
+    def _online_negatives(self, idx: torch.Tensor, vocab_labels: torch.Tensor
+                          ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """Vocabulary neighbours of the top proposals whose PDMS is ``online_pdms_gap`` below their anchor's.
+
+        Anchor-major, nearest first; up to ``data.max_negatives`` per scene (fewer are marked invalid).
+        """
+        cfg, vocab = self.cfg, self.model.proposal.vocabulary
+        b = idx.shape[0]
+        h = max(1, cfg.data.max_negatives)
+        anchors = idx[:, : min(cfg.online_anchors, idx.shape[1])]  # (B, A)
+        neigh = self.vocab_neighbours[anchors].flatten(1)  # (B, A*k)
+        pdms = vocab_labels[..., -1]  # (B, V)
+        k = self.vocab_neighbours.shape[1]
+        gap = torch.gather(pdms, 1, anchors).repeat_interleave(k, dim=1) - torch.gather(pdms, 1, neigh)
+        ok = gap >= cfg.online_pdms_gap
+        pos = torch.arange(neigh.shape[1], device=idx.device).expand(b, -1)
+        order = torch.argsort(torch.where(ok, pos, pos + neigh.shape[1]), dim=1)[:, :h]
+        sel, sel_ok = torch.gather(neigh, 1, order), torch.gather(ok, 1, order)
+        labels = torch.gather(vocab_labels, 1, sel[..., None].expand(-1, -1, vocab_labels.shape[-1]))
+        return vocab[sel], labels, sel_ok
+
+
+def vocab_neighbours(vocab: np.ndarray, k: int) -> torch.Tensor:
+    """(V, k) indices of each vocabulary entry's nearest other entries by ADE (exact, via bank.Retriever)."""
+    from bank.retrieval import Retriever
+
+    k = min(k, len(vocab) - 1)
+    _, idx = Retriever(vocab, "ade").knn(vocab, k + 1)
+    return torch.from_numpy(np.ascontiguousarray(idx[:, 1:]).astype(np.int64))
 
 
 def _param_groups(model: nn.Module, weight_decay: float) -> list[dict[str, Any]]:
@@ -116,12 +154,23 @@ class Trainer:
             if not getattr(d, key):
                 raise ValueError(f"data.{key} is required (see `dawam train --help`)")
         self.vocab = load_vocab(d.vocab)
+        use_mined = d.negatives and cfg.hard_negatives == "on" and cfg.negatives == "mined"
         self.paths = DataPaths(shards=Path(d.shards), vocab=Path(d.vocab), labels=Path(d.labels) if d.labels else None,
-                               negatives=Path(d.negatives) if d.negatives and cfg.hard_negatives == "on" else None)
+                               negatives=Path(d.negatives) if use_mined else None)
         self.train_ds = PlanningDataset(self.paths, d.train_split, image_hw=cfg.model.image_hw,
                                         factors=cfg.model.factors, max_negatives=d.max_negatives)
         self.model = DAWAM(cfg.model, self.vocab).to(self.device)
-        self.forward_module: nn.Module = _TrainForward(self.model, cfg)
+        if cfg.init_from:
+            src = Path(cfg.init_from)
+            ckpt = resolve(src, "best") if (src / "ckpt").exists() else src
+            state, _, _ = load_checkpoint(ckpt, with_train_state=False)
+            self.model.load_state_dict(state)
+            self.log(f"initialised the model from {ckpt}")
+        if cfg.trainable == "scorer":
+            self.model.requires_grad_(False)
+            self.model.scorer.requires_grad_(True)
+        neigh = vocab_neighbours(self.vocab, cfg.online_neighbours) if cfg.negatives == "online" else None
+        self.forward_module: nn.Module = _TrainForward(self.model, cfg, neigh).to(self.device)
         if self.dist.enabled:
             self.forward_module = nn.parallel.DistributedDataParallel(
                 self.forward_module, device_ids=[self.device.index] if self.device.type == "cuda" else None,

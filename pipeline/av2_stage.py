@@ -36,7 +36,7 @@ class _Unit:
 
 
 def _hash_dir(d: Path) -> dict[str, str]:
-    return {str(f): sha256_file(f) for f in sorted(d.rglob("*")) if f.is_file() and f.suffix in (".feather", ".json")}
+    return {str(f): sha256_file(f) for f in sorted(d.rglob("*")) if f.is_file() and f.suffix in (".feather", ".json", ".jpg")}
 
 
 def _import_one(unit: _Unit) -> dict[str, Any]:
@@ -48,7 +48,7 @@ def _import_one(unit: _Unit) -> dict[str, Any]:
     if out.exists() and not unit.force:
         return {"file": out.name, "inputs": hashes, "resumed": True}
     log = import_av2_log(unit.log_dir, render_camera=unit.render_camera)
-    write_log(log, out)
+    write_log(log, out, command_source="derived")
     return {"file": out.name, "inputs": hashes, "resumed": False, "poses": int(len(log.pose_time_ns)),
             "agents_rows": int(len(log.agents.track_id)), "images": len(log.image_jpeg)}
 

@@ -108,3 +108,24 @@ def write_shard_dir(root: Path, logs: list[LogSegment], splits: dict[str, str] |
     write_manifest(root, stage="convert", config={}, inputs={}, counts={"scenes": sum(s["num_scenes"] for s in shards)},
                    extra={"shards": shards})
     return root
+
+
+@pytest.fixture(scope="session")
+def tiny_train_data(tmp_path_factory):
+    """Shards (train + val), a vocabulary and its labels for trainer tests."""
+    from bank.augment import perturb_lateral, perturb_longitudinal
+
+    root = tmp_path_factory.mktemp("train_data")
+    logs = [make_straight_log(log_id=f"log{i}", speed_mps=5.0 + 2 * i, duration_s=8.0) for i in range(3)]
+    write_shard_dir(root / "shards", logs, splits={"log2": "val"})
+    from pipeline.shard import SceneDataset
+
+    ds = SceneDataset(root / "shards", "train")
+    experts = np.stack([ds[i].expert_future for i in range(len(ds))]).astype(np.float32)
+    vocab = np.concatenate([experts] + [perturb_lateral(experts, o) for o in (-3.0, -1.5, 1.5, 3.0)]
+                           + [perturb_longitudinal(experts, s) for s in (0.5, 1.5)]).astype(np.float32)
+    np.save(root / "vocab.npy", vocab)
+    from pipeline.label_stage import LabelStageConfig, run_label
+
+    run_label(root / "shards", root / "vocab.npy", root / "labels", LabelStageConfig())
+    return root

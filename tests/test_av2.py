@@ -340,6 +340,16 @@ def test_front_camera_images_are_used(synth_log):
     assert abs(int(dec.mean()) - 6) <= 2  # the image at sweep 3 is image index 6
 
 
+def test_sweep_without_annotations_keeps_10hz_poses(synth_log):
+    d, truth = synth_log
+    gone = int(truth["sweep_ns"][7])
+    rewrite_table(d / "annotations.feather",
+                  lambda t: t.filter(pa.array(t.column("timestamp_ns").to_numpy() != gone)))
+    log = import_quiet(d)
+    np.testing.assert_array_equal(log.pose_time_ns, truth["sweep_ns"])  # the gap is filled from the pose table
+    assert log.agents.num_frames == len(truth["sweep_ns"]) - 1 and gone not in log.agents.time_ns
+
+
 def test_unknown_category_warning_counts_rows(synth_log):
     d, truth = synth_log
     with pytest.warns(Av2CategoryWarning, match=rf"{len(truth['sweep_ns'])} annotation row\(s\)"):
@@ -387,7 +397,8 @@ def test_real_log_counts(log_id):
     assert {"vehicle", "pedestrian", "barrier"} <= set(log.agents.category.tolist())
     assert len(log.map.drivable) == exp["drivable"] and len(log.map.lanes) == exp["lanes"]
     assert len(log.map.crosswalks) == exp["crossings"] and log.map_name == exp["map_name"]
-    assert np.all(np.isfinite(log.agents.state)) and np.all(log.agents.state[:, AgentCol.LENGTH :AgentCol.HEIGHT + 1] > 0)
+    assert np.all(np.isfinite(log.agents.state))
+    assert np.all(log.agents.state[:, AgentCol.LENGTH : AgentCol.HEIGHT + 1] > 0)
     assert log.camera is None and len(log.image_jpeg) == 0
 
 
@@ -516,7 +527,7 @@ def test_real_log_mcap_round_trip(tmp_path):
 
     log = real_log(REAL_LOGS[1])
     path = tmp_path / "av2.mcap"
-    write_log(log, path)
+    write_log(log, path, command_source="derived")
     back = read_log(path)
     assert back.log_id == log.log_id and back.dataset == "av2" and back.base_link_origin == "rear_axle"
     assert back.license == log.license
@@ -538,4 +549,9 @@ def test_real_log_mcap_round_trip(tmp_path):
         ref = lanes_a[ln.lane_id]
         np.testing.assert_allclose(ln.center_xy, ref.center_xy, atol=1e-5)
         assert ln.successors == ref.successors and ln.is_intersection == ref.is_intersection
-    assert back.ego.length_m == pytest.approx(log.ego.length_m)
+    for f in ("length_m", "width_m", "height_m", "rear_axle_to_center_m", "wheel_base_m"):
+        assert getattr(back.ego, f) == pytest.approx(getattr(log.ego, f)), f
+    assert back.time_epoch == "av2" and back.map_name == log.map_name and "Argo AI" in back.source
+    cw = {p.poly_id: p.xy for p in log.map.crosswalks}
+    for p in back.map.crosswalks:
+        np.testing.assert_allclose(p.xy, cw[p.poly_id], atol=1e-5)

@@ -7,28 +7,14 @@ import json
 import numpy as np
 import pytest
 
-from bank.augment import perturb_lateral, perturb_longitudinal
 from dawam.recipes import tiny_cpu
 from dawam.trainer import Trainer
 from tests.conftest import make_straight_log, write_shard_dir
 
 
 @pytest.fixture(scope="module")
-def data_dir(tmp_path_factory):
-    root = tmp_path_factory.mktemp("train_data")
-    logs = [make_straight_log(log_id=f"log{i}", speed_mps=5.0 + 2 * i, duration_s=8.0) for i in range(3)]
-    write_shard_dir(root / "shards", logs, splits={"log2": "val"})
-    from pipeline.shard import SceneDataset
-
-    ds = SceneDataset(root / "shards", "train")
-    experts = np.stack([ds[i].expert_future for i in range(len(ds))]).astype(np.float32)
-    vocab = np.concatenate([experts] + [perturb_lateral(experts, o) for o in (-3.0, -1.5, 1.5, 3.0)]
-                           + [perturb_longitudinal(experts, s) for s in (0.5, 1.5)]).astype(np.float32)
-    np.save(root / "vocab.npy", vocab)
-    from pipeline.label_stage import LabelStageConfig, run_label
-
-    run_label(root / "shards", root / "vocab.npy", root / "labels", LabelStageConfig())
-    return root
+def data_dir(tiny_train_data):
+    return tiny_train_data
 
 
 def _cfg(data_dir, out, **kw):
@@ -68,3 +54,30 @@ def test_training_reduces_loss(data_dir, tmp_path):
     planning = np.array(_losses(run, "factor")) + np.array(_losses(run, "score")) + np.array(_losses(run, "rank"))
     assert np.mean(planning[-5:]) < 0.75 * np.mean(planning[:5])
     assert np.mean(_losses(run, "proposal")[-5:]) < np.mean(_losses(run, "proposal")[:5])
+
+
+def test_online_negatives_and_scorer_only_stage(data_dir, tmp_path):
+    """Authors' options: negatives mined online from vocabulary labels; a scorer-only second stage."""
+    import torch
+
+    t = Trainer(_cfg(data_dir, tmp_path / "s1", negatives="online", **{"optim.max_steps": 2, "data.max_negatives": 4}))
+    batch = next(iter(t._loader(t._epoch_batches(0))))
+    from dawam.batch import ModelInput
+
+    inp = ModelInput(frames=batch["frames"], ego_status=batch["ego_status"], command=batch["command"])
+    _, targets, _ = t.forward_module(inp, batch)
+    neg = targets.is_negative
+    assert neg.any(), "the vocabulary holds laterally shifted copies, so some neighbours must be much worse"
+    pdms = targets.labels[..., -1]
+    n = t.model.cfg.num_candidates
+    # every valid online negative is >= 0.2 PDMS below one of the anchors (at most the best anchor's PDMS - 0.2)
+    assert torch.all(pdms[:, n:][neg[:, n:]] <= pdms[:, :n].max(dim=1).values.repeat_interleave(
+        neg[:, n:].sum(1)) - 0.2 + 1e-6)
+    t.fit()
+    s2 = Trainer(_cfg(data_dir, tmp_path / "s2", trainable="scorer", init_from=str(tmp_path / "s1"),
+                      **{"optim.max_steps": 2}))
+    before = {k: v.clone() for k, v in s2.model.state_dict().items()}
+    s2.fit()
+    after = s2.model.state_dict()
+    changed = {k for k in before if not torch.equal(before[k], after[k])}
+    assert changed and all(k.startswith("scorer.") for k in changed)

@@ -1,0 +1,74 @@
+"""Scorer S_psi and its heads.
+
+Per candidate, a transformer runs over the token sequence ``[a_i ; context tokens ; Z_hat_i tokens]`` (each group
+with a learned type embedding, futures with a position embedding); h_i is the output at the a_i slot, so every
+future token interacts with the action and the scene at token level (no pooling of futures into one vector).
+The context tokens (C pooled from Z_t by cross-attention plus one ego-status/command token) are computed once per
+scene and shared by the N candidates, which keeps N = 32 dense futures affordable.
+
+Heads: one linear layer gives the factor logits q_hat_i (one output per factor, i.e. dedicated linear heads); the
+utility head is an MLP on ``[h_i ; sigmoid(q_hat_i)]`` giving the utility logit s_hat_i. Inference = argmax s_hat_i.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from dawam.model.layers import CrossBlock, SelfBlock, mlp
+
+# Ego-status normalisation (divide): vx, vy (m/s), ax, ay (m/s^2), yaw rate (rad/s).
+EGO_STATUS_SCALE: tuple[float, ...] = (10.0, 2.0, 3.0, 3.0, 0.5)
+NUM_COMMANDS = 4
+
+
+class SceneContext(nn.Module):
+    """C learned queries cross-attend to Z_t -> (B, C, d); plus an ego token from ego status and command."""
+
+    def __init__(self, d: int, heads: int, mlp_ratio: float, num_tokens: int) -> None:
+        super().__init__()
+        self.queries = nn.Parameter(torch.randn(num_tokens, d) * 0.02)
+        self.pool = CrossBlock(d, heads, mlp_ratio)
+        self.ego_mlp = mlp([len(EGO_STATUS_SCALE), d, d])
+        self.command_embed = nn.Embedding(NUM_COMMANDS, d)
+        self.register_buffer("ego_scale", torch.tensor(EGO_STATUS_SCALE), persistent=False)
+
+    def ego_token(self, ego_status: torch.Tensor, command: torch.Tensor) -> torch.Tensor:
+        """(B, 5), (B,) -> (B, d)."""
+        if not command.is_cuda and (command.min() < 0 or command.max() >= NUM_COMMANDS):  # no GPU sync
+            raise ValueError(f"command values must be in 0..{NUM_COMMANDS - 1}")
+        return self.ego_mlp(ego_status / self.ego_scale) + self.command_embed(command)
+
+    def forward(self, scene: torch.Tensor, pos: torch.Tensor, ego: torch.Tensor) -> torch.Tensor:
+        """scene (B, M, d), pos (M, d), ego (B, d) -> context (B, C + 1, d)."""
+        q = self.queries.expand(scene.shape[0], -1, -1)
+        return torch.cat([self.pool(q, scene + pos), ego[:, None]], dim=1)
+
+
+class TrajectoryScorer(nn.Module):
+    def __init__(self, d: int, heads: int, mlp_ratio: float, depth: int, num_future_tokens: int,
+                 num_factors: int) -> None:
+        super().__init__()
+        self.type_embed = nn.Parameter(torch.randn(3, d) * 0.02)  # action, context, future
+        self.future_pos = nn.Parameter(torch.randn(num_future_tokens, d) * 0.02)
+        self.blocks = nn.ModuleList(SelfBlock(d, heads, mlp_ratio) for _ in range(depth))
+        self.norm = nn.LayerNorm(d)
+        self.factor_head = nn.Linear(d, num_factors)
+        self.utility_head = mlp([d + num_factors, d, 1])
+
+    def forward(self, action: torch.Tensor, context: torch.Tensor, future: torch.Tensor | None
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """action (B, N, d), context (B, C, d), future (B, N, Mf, d) or None ->
+        h (B, N, d), factor logits (B, N, F), utility logits (B, N)."""
+        b, n, d = action.shape
+        parts = [(action + self.type_embed[0])[:, :, None],
+                 (context + self.type_embed[1])[:, None].expand(b, n, -1, -1)]
+        if future is not None:
+            parts.append(future.expand(b, n, -1, -1) + self.future_pos + self.type_embed[2])
+        x = torch.cat(parts, dim=2)
+        for blk in self.blocks:
+            x = blk(x)
+        h = self.norm(x[:, :, 0])
+        factor_logits = self.factor_head(h)
+        utility = self.utility_head(torch.cat([h, torch.sigmoid(factor_logits)], dim=-1)).squeeze(-1)
+        return h, factor_logits, utility

@@ -1,0 +1,27 @@
+"""DDP under torchrun: 2 CPU processes with the gloo backend train a few steps; rank 0 alone writes."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+
+@pytest.mark.slow
+def test_torchrun_two_cpu_processes(tiny_train_data, tmp_path):
+    run = tmp_path / "run"
+    env = dict(os.environ, OMP_NUM_THREADS="1", DAWAM_NO_PROGRESS="1")
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2",
+           "-m", "dawam.cli", "train", "--recipe", "tiny", "--shards", str(tiny_train_data / "shards"),
+           "--vocab", str(tiny_train_data / "vocab.npy"), "--labels", str(tiny_train_data / "labels"),
+           "--out", str(run), "--max-steps", "2", "--set", "optim.batch_size=2", "--set", "log_every=1",
+           "--set", "model.num_candidates=8", "--set", "data.val_max_scenes=2", "--set", "threads=1"]
+    res = subprocess.run(cmd, env=env, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    train = [x for x in lines if x["kind"] == "train"]
+    assert [x["step"] for x in train] == [1, 2]  # one writer: rank 0
+    assert (run / "best.json").exists()

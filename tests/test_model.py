@@ -1,0 +1,436 @@
+"""DA-WAM model: ViT/RoPE, checkpoint loading, LoRA, EMA, variants, gradient routing, no future leak."""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+import pytest
+import torch
+
+from dawam.batch import ModelInput, TrainTargets
+from dawam.losses import LossConfig, compute_losses, match_expert, training_step
+from dawam.model import DAWAM, CheckpointError, load_vjepa_checkpoint, tiny_model_config, vitl_model_config
+from dawam.model.ema import ema_momentum, ema_pairs, ema_update_
+from dawam.model.lora import LoRALinear, inject_lora, load_lora_state_dict, lora_state_dict, mark_only_lora_trainable
+from dawam.model.vit import VisionTransformer, apply_rope, grid_positions, rope_chunk_dim, rope_cos_sin
+
+POSE_SCALE = torch.tensor([10.0, 3.0, 0.2])
+
+
+def make_batch(cfg, b=2, n=6, v=32, n_neg=2, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    h, w = cfg.image_hw
+    vocab = torch.randn(v, 8, 3, generator=g) * POSE_SCALE
+    inp = ModelInput(torch.rand(b, 2, 3, h, w, generator=g), torch.randn(b, 5, generator=g),
+                     torch.randint(0, 4, (b,), generator=g))
+    cand = torch.randn(b, n, 8, 3, generator=g) * POSE_SCALE
+    neg = torch.zeros(b, n, dtype=torch.bool)
+    if n_neg:
+        neg[:, -n_neg:] = True
+    labels = torch.rand(b, n, 6, generator=g).round()
+    labels[..., 2] = torch.rand(b, n, generator=g)
+    labels[..., 5] = torch.rand(b, n, generator=g)
+    tt = TrainTargets(torch.rand(b, 3, h, w, generator=g), cand, torch.ones(b, n, dtype=torch.bool), neg, labels,
+                      torch.randn(b, 8, 3, generator=g) * POSE_SCALE)
+    return vocab, inp, tt
+
+
+def tiny_vit(**kw):
+    return VisionTransformer(embed_dim=48, depth=2, heads=2, rope_ref_grid=4, **kw)
+
+
+# ------------------------------------------------------------------------------------------ RoPE / ViT
+def test_rope_tables_and_relative_position_equivariance():
+    assert rope_chunk_dim(64) == 20  # ViT-L: 3 x 20 rotated, 4 left as is
+    t, h, w = grid_positions(1, 4, 8, ref_grid=None)
+    cos, sin = rope_cos_sin(t, h, w, 64)
+    assert cos.shape == sin.shape == (32, 64)
+    assert torch.allclose(cos[:, 60:], torch.ones(32, 4)) and torch.allclose(sin[:, 60:], torch.zeros(32, 4))
+    # Pair layout: each angle covers two adjacent channels.
+    assert torch.allclose(cos[:, 0::2][:, :30], cos[:, 1::2][:, :30])
+
+    g = torch.Generator().manual_seed(1)
+    q, k = torch.randn(64, generator=g), torch.randn(64, generator=g)
+
+    def score(pq, pk):
+        cq, sq = rope_cos_sin(*[torch.tensor([float(x)]) for x in pq], 64)
+        ck, sk = rope_cos_sin(*[torch.tensor([float(x)]) for x in pk], 64)
+        return (apply_rope(q[None], cq, sq) * apply_rope(k[None], ck, sk)).sum()
+
+    base = score((0, 1, 2), (1, 3, 0))
+    for shift in [(3, 0, 0), (0, 5, 0), (0, 0, 7), (2, 4, 6)]:
+        shifted = score(tuple(a + s for a, s in zip((0, 1, 2), shift)), tuple(a + s for a, s in zip((1, 3, 0), shift)))
+        assert torch.allclose(base, shifted, atol=1e-4)
+    assert not torch.allclose(base, score((0, 1, 2), (1, 4, 0)), atol=1e-3)  # depends on the offset
+    # Norm-preserving rotation.
+    c, s = rope_cos_sin(torch.tensor([2.0]), torch.tensor([3.0]), torch.tensor([5.0]), 64)
+    assert torch.allclose(apply_rope(q[None], c, s).norm(), q.norm(), atol=1e-5)
+
+
+def test_rope_interpolation_rescales_grid():
+    _, h, w = grid_positions(1, 4, 8, ref_grid=16)
+    assert float(h.max()) == pytest.approx(12.0) and float(w.max()) == pytest.approx(14.0)
+
+
+def test_vit_shapes_names_and_tokenizers():
+    vit = tiny_vit()
+    names = set(vit.state_dict())
+    for key in ("patch_embed.proj.weight", "patch_embed_img.proj.weight", "img_mod_embed", "video_mod_embed",
+                "blocks.1.attn.qkv.weight", "blocks.1.attn.proj.bias", "blocks.0.mlp.fc1.weight",
+                "blocks.0.mlp.fc2.weight", "blocks.0.norm1.weight", "norms_block.1.weight"):
+        assert key in names
+    assert not any("pos_embed" in n for n in names)
+    assert vit.patch_embed.proj.kernel_size == (2, 16, 16)
+    x = torch.rand(2, 3, 2, 32, 64)
+    assert vit(x).shape == (2, 8, 48)  # two frames -> one temporal slot of 2x4 patches
+    assert vit(x, hierarchical=True).shape == (2, 8, 96)
+    assert vit(x[:, :, :1]).shape == (2, 8, 48)  # image path (tubelet 1)
+    with pytest.raises(ValueError, match="multiple of patch"):
+        vit(torch.rand(1, 3, 2, 30, 64))
+
+
+def test_vitl_on_meta_device_has_about_300m_params_and_512_tokens():
+    cfg = vitl_model_config()
+    assert cfg.grid_hw == (16, 32) and cfg.num_scene_tokens == 512
+    with torch.device("meta"):
+        model = DAWAM(cfg, torch.zeros(64, 8, 3))
+        enc_params = sum(p.numel() for p in model.encoder.parameters())
+        base = sum(p.numel() for n, p in model.encoder.named_parameters() if "lora_" not in n)
+        assert 295e6 < base < 315e6, base
+        lora = sum(p.numel() for n, p in model.encoder.named_parameters() if "lora_" in n)
+        assert lora == 24 * (32 * 1024 + 3 * 1024 * 32 + 32 * 1024 + 1024 * 32)
+        assert model.encoder.out_layers == (5, 11, 17, 23)
+        z = model.encoder(torch.zeros(1, 3, 2, 256, 512))
+    assert z.shape == (1, 512, 1024) and enc_params > base
+
+
+# ------------------------------------------------------------------------------------------ checkpoint
+def test_checkpoint_loader_priority_prefixes_and_strict_errors(tmp_path):
+    torch.manual_seed(0)
+    ref = tiny_vit()
+    state = ref.state_dict()
+
+    def noisy():
+        return {k: v + 1.0 for k, v in state.items()}
+
+    path = tmp_path / "vjepa2_1.pt"
+    torch.save({"encoder": noisy(), "target_encoder": noisy(),
+                "ema_encoder": {f"module.backbone.{k}": v for k, v in state.items()}, "epoch": 3}, path)
+    model = tiny_vit()
+    assert load_vjepa_checkpoint(model, path) == "ema_encoder"
+    assert all(torch.equal(model.state_dict()[k], v) for k, v in state.items())
+
+    torch.save({"encoder": noisy(), "target_encoder": {f"module.{k}": v for k, v in state.items()}}, path)
+    model = tiny_vit()
+    assert load_vjepa_checkpoint(model, path) == "target_encoder"
+    assert torch.equal(model.blocks[0].attn.qkv.weight, state["blocks.0.attn.qkv.weight"])
+
+    torch.save({"encoder": {f"backbone.{k}": v for k, v in state.items()}}, path)
+    assert load_vjepa_checkpoint(tiny_vit(), path) == "encoder"
+
+    bad = dict(state)
+    del bad["blocks.1.mlp.fc2.bias"]
+    bad["pos_embed"] = torch.zeros(1, 8, 48)
+    bad["blocks.0.attn.qkv.weight"] = torch.zeros(3, 3)
+    torch.save({"ema_encoder": bad}, path)
+    with pytest.raises(CheckpointError) as err:
+        load_vjepa_checkpoint(tiny_vit(), path)
+    msg = str(err.value)
+    assert "blocks.1.mlp.fc2.bias" in msg and "pos_embed" in msg and "blocks.0.attn.qkv.weight" in msg
+    assert "missing" in msg and "unexpected" in msg and str(path) in msg
+
+    torch.save({"opt": {}}, path)
+    with pytest.raises(CheckpointError, match="ema_encoder"):
+        load_vjepa_checkpoint(tiny_vit(), path)
+    with pytest.raises(CheckpointError, match="not found"):
+        load_vjepa_checkpoint(tiny_vit(), tmp_path / "missing.pt")
+
+
+def test_dawam_loads_pretrained_before_lora_and_target_copy(tmp_path):
+    cfg = tiny_model_config()
+    src = DAWAM(cfg).encoder  # has LoRA; its base weights are what an official file would hold
+    base = {k: v + 0.5 for k, v in src.state_dict().items() if "lora_" not in k}
+    path = tmp_path / "ckpt.pt"
+    torch.save({"ema_encoder": {f"module.{k}": v for k, v in base.items()}}, path)
+    model = DAWAM(dataclasses.replace(cfg, pretrained=str(path)))
+    for k, v in base.items():
+        assert torch.equal(model.encoder.state_dict()[k], v)
+        assert torch.equal(model.target_encoder.state_dict()[k], v)
+    late = DAWAM(cfg)
+    assert late.load_pretrained_encoder(path) == "ema_encoder"
+    assert torch.equal(late.target_encoder.blocks[0].attn.qkv.weight, base["blocks.0.attn.qkv.weight"])
+
+
+# ------------------------------------------------------------------------------------------ LoRA
+def test_lora_targets_freezes_base_and_roundtrips():
+    torch.manual_seed(0)
+    vit = tiny_vit()
+    x = torch.rand(1, 3, 2, 32, 64)
+    before = vit(x).detach()
+    names = inject_lora(vit, r"blocks\.\d+\.attn\.(qkv|proj)", rank=4, alpha=4.0)
+    assert names == ["blocks.0.attn.proj", "blocks.0.attn.qkv", "blocks.1.attn.proj", "blocks.1.attn.qkv"]
+    assert not isinstance(vit.patch_embed.proj, LoRALinear)  # the suffix "proj" must not catch the tokenizer
+    n_train = mark_only_lora_trainable(vit)
+    assert n_train == sum(p.numel() for n, p in vit.named_parameters() if "lora_" in n)
+    assert torch.allclose(vit(x), before, atol=1e-6)  # B = 0 at init
+    assert "blocks.0.attn.qkv.weight" in vit.state_dict()  # checkpoint names unchanged
+
+    base_before = {n: p.detach().clone() for n, p in vit.named_parameters() if "lora_" not in n}
+    opt = torch.optim.SGD([p for p in vit.parameters() if p.requires_grad], lr=0.5)
+    (vit(x) * torch.randn(1, 8, 48)).sum().backward()  # not .square(): LN outputs have a fixed norm
+    opt.step()
+    assert all(torch.equal(p, base_before[n]) for n, p in vit.named_parameters() if "lora_" not in n)
+    adapted = vit(x).detach()
+    assert not torch.allclose(adapted, before, atol=1e-5)
+
+    fresh = tiny_vit()
+    fresh.load_state_dict({k: v for k, v in vit.state_dict().items() if "lora_" not in k}, strict=False)
+    inject_lora(fresh, r"blocks\.\d+\.attn\.(qkv|proj)", rank=4, alpha=4.0)
+    sd = lora_state_dict(vit)
+    assert sd and all("lora_" in k for k in sd)
+    load_lora_state_dict(fresh, sd)
+    assert torch.allclose(fresh(x), adapted, atol=1e-6)
+    with pytest.raises(ValueError, match="missing"):
+        load_lora_state_dict(fresh, {k: v for k, v in list(sd.items())[1:]})
+    with pytest.raises(ValueError, match="matched no"):
+        inject_lora(tiny_vit(), r"nothing\.here", 4, 4.0)
+
+
+def test_lora_qv_leaves_k_untouched():
+    lin = torch.nn.Linear(6, 18)
+    lora = LoRALinear(lin, 2, 2.0, out_mask=torch.tensor([1.0] * 6 + [0.0] * 6 + [1.0] * 6))
+    torch.nn.init.normal_(lora.lora_B)
+    x = torch.randn(3, 6)
+    delta = lora(x) - lin(x)
+    assert torch.allclose(delta[:, 6:12], torch.zeros(3, 6))
+    assert delta[:, :6].abs().sum() > 0 and delta[:, 12:].abs().sum() > 0
+
+
+# ------------------------------------------------------------------------------------------ EMA / target
+def test_ema_momentum_schedule():
+    assert ema_momentum(0, 0.99925, 0.99925, 0) == pytest.approx(0.99925)
+    assert ema_momentum(10_000, 0.99925, 1.0, 0) == pytest.approx(0.99925)
+    assert ema_momentum(0, 0.99, 1.0, 100) == pytest.approx(0.99)
+    assert ema_momentum(50, 0.99, 1.0, 100) == pytest.approx(0.995)
+    assert ema_momentum(500, 0.99, 1.0, 100) == pytest.approx(1.0)
+
+
+def test_ema_update_math_and_only_trainable_weights():
+    torch.manual_seed(0)
+    cfg = tiny_model_config(ema_momentum=0.9, ema_momentum_end=0.9)
+    model = DAWAM(cfg)
+    with torch.no_grad():
+        for n, p in model.encoder.named_parameters():
+            p.add_(1.0)  # online != target everywhere, also in the frozen base
+    online = {n: p.detach().clone() for n, p in model.encoder.named_parameters()}
+    target = {n: p.detach().clone() for n, p in model.target_encoder.named_parameters()}
+    assert model.after_optimizer_step(1) == pytest.approx(0.9)
+    for n, p in model.target_encoder.named_parameters():
+        if "lora_" in n:
+            assert torch.allclose(p, 0.9 * target[n] + 0.1 * online[n], atol=1e-6)
+        else:
+            assert torch.equal(p, target[n])  # frozen base weights are not EMA'd
+    assert all(not p.requires_grad for p in model.target_encoder.parameters())
+    t_list, o_list = ema_pairs(model.encoder, model.target_encoder)
+    assert len(t_list) == 2 * 4  # A and B of 4 adapted layers
+    t = [torch.zeros(3)]
+    ema_update_(t, [torch.ones(3)], 0.75)
+    assert torch.allclose(t[0], torch.full((3,), 0.25))
+
+
+@pytest.mark.parametrize("target", ["ema", "frozen", "separate", "shared"])
+def test_target_policies(target):
+    cfg = tiny_model_config(target=target)
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab)
+    out, losses = training_step(model, inp, tt, LossConfig())
+    assert out.target_future is not None and out.target_future.shape == (2, cfg.num_scene_tokens, 64)
+    # Layer-normed targets.
+    assert torch.allclose(out.target_future.mean(-1), torch.zeros(2, cfg.num_scene_tokens), atol=1e-4)
+    losses["total"].backward()
+    if target == "shared":
+        assert model.target_encoder is None
+    else:
+        grads = [p.grad for p in model.target_encoder.parameters() if p.grad is not None]
+        if target == "separate":
+            assert grads and any(g.abs().sum() > 0 for g in grads)
+        else:
+            assert not grads
+    assert not any(k.startswith("target_encoder.") for k in model.inference_state_dict())
+    torch.optim.SGD([p for p in model.encoder.parameters() if p.requires_grad], lr=1.0).step()
+    before = {n: p.detach().clone() for n, p in (model.target_encoder or model.encoder).named_parameters()}
+    model.after_optimizer_step(1)
+    changed = any(not torch.equal(p, before[n]) for n, p in (model.target_encoder or model.encoder).named_parameters())
+    assert changed == (target == "ema")
+
+
+def test_target_clip_modes_and_no_target_for_futureless_variants():
+    for clip in ("repeat", "pair", "image"):
+        cfg = tiny_model_config(target_clip=clip)
+        vocab, inp, tt = make_batch(cfg)
+        out = DAWAM(cfg, vocab)(inp, tt.candidates, future_frame=tt.future_frame, expert_index=torch.tensor([0, 1]))
+        assert out.target_future.shape == (2, 32, 64)
+    assert DAWAM(tiny_model_config(future="none")).target_encoder is None
+    assert DAWAM(tiny_model_config(future="current_latent")).target_encoder is None
+
+
+@pytest.mark.parametrize("mode", ["frozen", "lora", "full"])
+def test_encoder_modes(mode):
+    model = DAWAM(tiny_model_config(encoder=mode))
+    trainable = {n for n, p in model.encoder.named_parameters() if p.requires_grad}
+    if mode == "frozen":
+        assert not trainable
+    elif mode == "lora":
+        assert trainable and all("lora_" in n for n in trainable)
+    else:
+        assert trainable == {n for n, _ in model.encoder.named_parameters()}
+
+
+# ------------------------------------------------------------------------------------------ variants / grads
+@pytest.mark.parametrize("future", ["none", "shared_global", "current_latent", "action_conditioned"])
+@pytest.mark.parametrize("tokens", ["dense", "compact"])
+def test_future_variants_forward_backward(future, tokens):
+    cfg = tiny_model_config(future=future, future_tokens=tokens)
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab)
+    out, losses = training_step(model, inp, tt, LossConfig())
+    assert out.scores.shape == (2, 6) and out.factor_logits.shape == (2, 6, 5)
+    assert out.proposal_logits.shape == (2, 32)
+    if future == "none":
+        assert out.pred_future is None
+    else:
+        assert out.pred_future.shape == (2, 6, cfg.num_future_tokens, 64)
+    has_pred = future in ("shared_global", "action_conditioned")
+    assert (out.pred_target is not None) == has_pred and (float(losses["pred"].detach()) > 0) == has_pred
+    losses["total"].backward()
+    lora_grads = [p.grad for n, p in model.encoder.named_parameters() if "lora_B" in n]
+    assert all(g is not None and torch.isfinite(g).all() for g in lora_grads)
+    assert model.scorer.factor_head.weight.grad.abs().sum() > 0
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+@pytest.mark.parametrize("tokens", ["dense", "compact"])
+def test_pred_loss_gradient_reaches_only_expert_matched_candidate(tokens):
+    cfg = tiny_model_config(future_tokens=tokens)
+    vocab, inp, tt = make_batch(cfg, b=3, n=6)
+    model = DAWAM(cfg, vocab)
+    idx = match_expert(tt.candidates, tt.expert, tt.candidate_valid, tt.is_negative)
+    out = model(inp, tt.candidates, tt.candidate_valid, future_frame=tt.future_frame, expert_index=idx)
+    out.action_queries.retain_grad()
+    losses = compute_losses(out, tt, LossConfig(), cfg.factors, cfg.continuous_factors, idx)
+    losses["pred"].backward()
+    g = out.action_queries.grad.abs().sum(-1)  # (B, N)
+    for b in range(3):
+        assert g[b, idx[b]] > 0
+        others = [i for i in range(6) if i != int(idx[b])]
+        assert torch.all(g[b, others] == 0)
+
+
+def test_hard_negative_never_matched_even_when_identical_to_expert():
+    cfg = tiny_model_config()
+    vocab, inp, tt = make_batch(cfg, b=2, n=6, n_neg=2)
+    cand = tt.candidates.clone()
+    cand[:, -1] = tt.expert  # a hard negative exactly on the expert
+    cand[:, 1] = tt.expert + 0.3  # nearest generated candidate
+    tt = dataclasses.replace(tt, candidates=cand)
+    idx = match_expert(tt.candidates, tt.expert, tt.candidate_valid, tt.is_negative)
+    assert idx.tolist() == [1, 1]
+    only_neg = dataclasses.replace(tt, is_negative=torch.ones(2, 6, dtype=torch.bool))
+    assert match_expert(only_neg.candidates, only_neg.expert, only_neg.candidate_valid,
+                        only_neg.is_negative).tolist() == [-1, -1]
+    model = DAWAM(cfg, vocab)
+    out, losses = training_step(model, inp, only_neg, LossConfig())
+    assert float(losses["pred"]) == 0.0 and float(losses["matched_frac"]) == 0.0
+
+
+# ------------------------------------------------------------------------------------------ leak / inference
+def test_model_input_has_no_future_fields_and_online_path_ignores_future():
+    fields = {f.name for f in dataclasses.fields(ModelInput)}
+    assert fields == {"frames", "ego_status", "command"}
+    cfg = tiny_model_config()
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab).eval()
+    idx = torch.tensor([0, 2])
+    with torch.no_grad():
+        a = model(inp, tt.candidates, future_frame=tt.future_frame, expert_index=idx)
+        b = model(inp, tt.candidates, future_frame=torch.rand_like(tt.future_frame), expert_index=idx)
+        c = model(inp, tt.candidates, with_target=False)
+    assert torch.equal(a.scores, b.scores) and torch.equal(a.factor_logits, b.factor_logits)
+    assert torch.equal(a.pred_future, b.pred_future) and torch.equal(a.scores, c.scores)
+    assert not torch.allclose(a.target_future, b.target_future)
+    assert c.target_future is None and c.pred_target is None
+
+
+def test_propose_and_plan():
+    cfg = tiny_model_config(num_candidates=5)
+    vocab, inp, _ = make_batch(cfg, v=20)
+    model = DAWAM(cfg, vocab).eval()
+    prop = model.propose(inp)
+    assert prop.indices.shape == (2, 5) and prop.candidates.shape == (2, 5, 8, 3)
+    assert torch.equal(prop.candidates, vocab[prop.indices])
+    top = prop.logits.topk(5).indices
+    assert torch.equal(prop.indices, top)
+    plan = model.plan(inp)
+    assert plan.trajectory.shape == (2, 8, 3)
+    assert torch.equal(plan.index, plan.scores.argmax(1))
+    cand = vocab[:6][None].expand(2, -1, -1, -1)
+    valid = torch.ones(2, 6, dtype=torch.bool)
+    full = model.plan(inp, cand, valid)
+    valid[torch.arange(2), full.index] = False
+    masked = model.plan(inp, cand, valid)
+    assert torch.all(masked.index != full.index)
+    assert masked.proposal_indices is None
+    with pytest.raises(ValueError, match="top"):
+        model.propose(inp, 21)
+
+
+def test_inference_state_roundtrip():
+    cfg = tiny_model_config()
+    vocab, inp, tt = make_batch(cfg)
+    a, b = DAWAM(cfg, vocab).eval(), DAWAM(cfg, vocab).eval()
+    b.load_inference_state_dict(a.inference_state_dict())
+    with torch.no_grad():
+        assert torch.equal(a(inp, tt.candidates).scores, b(inp, tt.candidates).scores)
+
+
+def test_bad_inputs_name_the_field():
+    cfg = tiny_model_config()
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab)
+    with pytest.raises(ValueError, match="ego_status"):
+        model(dataclasses.replace(inp, ego_status=torch.zeros(2, 4)), tt.candidates)
+    with pytest.raises(ValueError, match="frames"):
+        model(dataclasses.replace(inp, frames=torch.rand(2, 2, 3, 32, 32)), tt.candidates)
+    with pytest.raises(ValueError, match="candidates"):
+        model(inp, tt.candidates[..., :2])
+    with pytest.raises(ValueError, match="num_candidates"):
+        tiny_model_config(num_candidates=65)
+
+
+def test_tiny_training_speed():
+    """Tiny config, batch 8 x 32 candidates, forward + backward + losses.
+
+    ~80 ms on 2 idle cores; the bound is loose because the test machine is shared (seen 0.5-2 s under load). It
+    still catches order-of-magnitude regressions (e.g. per-candidate Python loops or repeated K/V)."""
+    torch.manual_seed(0)
+    cfg = tiny_model_config()
+    vocab, inp, tt = make_batch(cfg, b=8, n=32, v=256, n_neg=4)
+    model = DAWAM(cfg, vocab)
+    lc = LossConfig()
+    times = []
+    for _ in range(4):
+        t0 = time.perf_counter()
+        _, losses = training_step(model, inp, tt, lc)
+        losses["total"].backward()
+        times.append(time.perf_counter() - t0)
+    print(f"tiny fwd+bwd B=8 N=32: {min(times[1:]) * 1000:.0f} ms")
+    assert min(times[1:]) < 5.0, times
+
+
+def test_ema_full_finetuning_covers_every_encoder_weight():
+    model = DAWAM(tiny_model_config(encoder="full"))
+    t_list, o_list = ema_pairs(model.encoder, model.target_encoder)
+    assert len(t_list) == len(list(model.encoder.parameters()))
+    frozen = DAWAM(tiny_model_config(encoder="frozen"))
+    assert frozen.after_optimizer_step(1) is None  # nothing trainable -> the EMA target stays the pretrained one
