@@ -33,7 +33,7 @@ class DemoScale:
 
 SCALES: dict[str, DemoScale] = {
     # ci: the smallest run that exercises every stage (the test suite runs it)
-    "ci": DemoScale(logs=4, duration_s=8.0, val_logs=1, test_logs=1, vocab=64, train_steps=12, batch_size=4,
+    "ci": DemoScale(logs=4, duration_s=10.0, val_logs=1, test_logs=1, vocab=48, train_steps=12, batch_size=4,
                     max_negatives=4, image_wh=(256, 128), eval_scenes=None),
     "tiny": DemoScale(logs=14, duration_s=20.0, val_logs=2, test_logs=2, vocab=256, train_steps=400,
                       batch_size=16, max_negatives=8, image_wh=(512, 256), eval_scenes=None),
@@ -145,8 +145,9 @@ def run_demo(out: str | Path, scale: str = "tiny", workers: int = 0) -> dict[str
     state["seconds_this_run"] = round(time.perf_counter() - t_all, 1)
     atomic_write_json(state_path, state)
     table = json.loads((out / "eval" / "table.json").read_text())
-    from dawam.evaluate import EvalResult
+    from dawam.evaluate import METHODS, EvalResult
 
-    print(EvalResult(table=table["table"], num_scenes=table["num_scenes"]).format_table())
+    ordered = {m: table["table"][m] for m in METHODS if m in table["table"]}
+    print(EvalResult(table=ordered, num_scenes=table["num_scenes"]).format_table())
     print(f"demo: report -> {report}")
     return {"report": str(report), "table": table["table"], "seconds": state["seconds"]}

@@ -13,7 +13,7 @@ import numpy as np
 
 from pipeline.common import atomic_write_text
 
-COLOURS_BGR = {"dawam": (40, 40, 220), "expert": (40, 160, 40), "constant_velocity": (200, 120, 0)}
+COLOURS_BGR = {"dawam": (40, 40, 220), "expert": (40, 160, 40), "constant_velocity": (0, 140, 255)}
 
 
 def _read_json(path: Path) -> dict[str, Any]:
@@ -116,8 +116,8 @@ def write_report(out: str | Path) -> Path:
     for k in ("scenes", "scenes_with_negatives", "negatives"):
         if k in ncount:
             rows.append([f"mining: {k.replace('_', ' ')}", ncount[k]])
-    if "by_failure" in ncount:
-        rows.append(["mining: negatives by failure kind", ", ".join(f"{k}: {v}" for k, v in ncount["by_failure"].items())])
+    if "per_kind" in ncount:
+        rows.append(["mining: negatives by failure kind", ", ".join(f"{k}: {v}" for k, v in ncount["per_kind"].items())])
     sections.append("<h2>Dataset</h2>" + _table_html(rows, ["", ""]))
 
     table = _read_json(out / "eval" / "table.json")
@@ -140,7 +140,7 @@ def write_report(out: str | Path) -> Path:
         sections.append(f"<h2>Planned vs expert</h2><p>not available: {html.escape(str(e))}</p>")
     insp = out / "inspect"
     if (insp / "index.html").exists():
-        charts = sorted(insp.glob("*.png"))
+        charts = sorted((insp / "charts").glob("*.png"))
         for c in charts:
             shutil.copy2(c, rep / f"inspect_{c.name}")
         imgs = "".join(f"<img src='inspect_{c.name}' width='360'>" for c in charts)

@@ -47,8 +47,8 @@ def atomic_write_text(path: str | Path, text: str) -> None:
     atomic_write_bytes(path, text.encode())
 
 
-def atomic_write_json(path: str | Path, obj: Any) -> None:
-    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=True, default=_json_default) + "\n")
+def atomic_write_json(path: str | Path, obj: Any, sort_keys: bool = True) -> None:
+    atomic_write_text(path, json.dumps(obj, indent=2, sort_keys=sort_keys, default=_json_default) + "\n")
 
 
 def atomic_save_npy(path: str | Path, arr: np.ndarray) -> None:
@@ -135,7 +135,7 @@ def write_manifest(out_dir: str | Path, *, stage: str, config: dict[str, Any], i
     if extra:
         manifest.update(extra)
     path = Path(out_dir) / MANIFEST_NAME
-    atomic_write_json(path, manifest)
+    atomic_write_json(path, manifest, sort_keys=False)
     return path
 
 
