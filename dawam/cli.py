@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import ConfigError
+from pipeline.config import ConfigError, HelpFormatter
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -132,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, text: str) -> argparse.ArgumentParser:
-        return sub.add_parser(name, help=text, description=text, formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+        return sub.add_parser(name, help=text, description=text, formatter_class=HelpFormatter)
 
     p = add("train", "Train DA-WAM (also under torchrun for DDP). Config keys: see docs/cli.md or the recipes.")
     p.add_argument("--recipe", default="tiny", choices=recipe_names(), help="base recipe")

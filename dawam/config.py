@@ -24,6 +24,8 @@ class DataConfig:
     max_negatives: int = field_help("hard-negative slots per scene", default=16)
     num_workers: int = field_help("DataLoader worker processes", default=0)
     val_max_scenes: int = field_help("scenes used per validation (0 = all)", default=0)
+    cache: bool = field_help("keep decoded samples in memory per loader worker (for datasets that fit in RAM)",
+                             default=False)
 
     def __post_init__(self) -> None:
         if self.max_negatives < 0 or self.num_workers < 0 or self.val_max_scenes < 0:

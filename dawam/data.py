@@ -45,7 +45,7 @@ class PlanningDataset(torch.utils.data.Dataset):
 
     def __init__(self, paths: DataPaths, split: str | None, *, image_hw: tuple[int, int],
                  factors: tuple[str, ...], max_negatives: int = 16, with_targets: bool = True,
-                 label_mode: str = "v1"):
+                 label_mode: str = "v1", cache: bool = False):
         self.paths = paths
         self.scenes = SceneDataset(paths.shards, split)
         if len(self.scenes) == 0:
@@ -60,6 +60,9 @@ class PlanningDataset(torch.utils.data.Dataset):
         self.label_mode = label_mode
         self._labels: Any = None
         self._negatives: Any = None
+        # decoded samples kept per worker process (small datasets: the first epoch decodes, the rest reuse)
+        self.cache = cache
+        self._cache: dict[int, dict[str, torch.Tensor]] = {}
 
     def __len__(self) -> int:
         return len(self.scenes)
@@ -78,41 +81,48 @@ class PlanningDataset(torch.utils.data.Dataset):
             self._negatives = NegativeTable(self.paths.negatives)
         return self._negatives
 
-    def vocab_labels(self, scene: Any) -> np.ndarray:
-        """(K, F+1) labels of the vocabulary in this scene, model column order."""
+    def vocab_labels(self, i: int, scene_id: str) -> np.ndarray:
+        """(K, F+1) labels of the vocabulary in scene ``i``, model column order."""
         table = self._label_table()
-        sid = scene.obs.scene_id
-        if table is not None and sid in table:
-            return select_columns(table.vocab_labels(sid), table.columns, self.columns, sid)
+        if table is not None and scene_id in table:
+            return select_columns(table.vocab_labels(scene_id), table.columns, self.columns, scene_id)
         from pipeline.label_stage import label_scenes
         from pipeline.pdm import LabelCol
 
-        vocab, _ = label_scenes([scene], self.vocab.astype(np.float64), self.label_mode)
-        return select_columns(vocab[0], [c.name for c in LabelCol], self.columns, sid)
+        vocab, _ = label_scenes([self.scenes[i]], self.vocab.astype(np.float64), self.label_mode)
+        return select_columns(vocab[0], [c.name for c in LabelCol], self.columns, scene_id)
 
     def __getitem__(self, i: int) -> dict[str, torch.Tensor]:
+        if self.cache and i in self._cache:
+            return self._cache[i]
+        out = self._load(i)
+        if self.cache:
+            self._cache[i] = out
+        return out
+
+    def _load(self, i: int) -> dict[str, torch.Tensor]:
         if not self.with_targets:
             obs = self.scenes.observation(i)
             out = observation_features(obs, self.image_hw)
             out["index"] = torch.tensor(i)
             return out
-        scene = self.scenes[i]
-        out = observation_features(scene.obs, self.image_hw)
+        obs, expert, future_jpeg = self.scenes.targets(i)
+        out = observation_features(obs, self.image_hw)
         out["index"] = torch.tensor(i)
-        out["future_frame"] = torch.from_numpy(decode_frame(scene.future_jpeg, self.image_hw, scene.scene_id))
-        out["expert"] = torch.from_numpy(np.asarray(scene.expert_future, np.float32))
-        out["vocab_labels"] = torch.from_numpy(self.vocab_labels(scene).astype(np.float32))
+        out["future_frame"] = torch.from_numpy(decode_frame(future_jpeg, self.image_hw, obs.scene_id))
+        out["expert"] = torch.from_numpy(np.asarray(expert, np.float32))
+        out["vocab_labels"] = torch.from_numpy(self.vocab_labels(i, obs.scene_id).astype(np.float32))
         h = self.max_negatives
         neg_poses = np.zeros((h, 8, 3), np.float32)
         neg_labels = np.zeros((h, len(self.columns)), np.float32)
         neg_valid = np.zeros(h, bool)
         table = self._negative_table()
         if table is not None and h > 0:
-            poses, labels, cols = table.get(scene.obs.scene_id)
+            poses, labels, cols = table.get(obs.scene_id)
             n = min(h, len(poses))
             if n:
                 neg_poses[:n] = poses[:n]
-                neg_labels[:n] = select_columns(labels[:n], cols, self.columns, scene.scene_id)
+                neg_labels[:n] = select_columns(labels[:n], cols, self.columns, obs.scene_id)
                 neg_valid[:n] = True
         out["neg_poses"] = torch.from_numpy(neg_poses)
         out["neg_labels"] = torch.from_numpy(neg_labels)

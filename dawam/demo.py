@@ -77,7 +77,7 @@ def run_demo(out: str | Path, scale: str = "tiny", workers: int = 0) -> dict[str
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}; choose {sorted(SCALES)}")
     sc = SCALES[scale]
-    out = Path(out)
+    out = Path(out).resolve()  # the written configs must work from any working directory
     cfg_dir = out / "configs"
     state_path = out / "demo_state.json"
     state: dict[str, Any] = json.loads(state_path.read_text()) if state_path.exists() else {}

@@ -158,7 +158,7 @@ class Trainer:
         self.paths = DataPaths(shards=Path(d.shards), vocab=Path(d.vocab), labels=Path(d.labels) if d.labels else None,
                                negatives=Path(d.negatives) if use_mined else None)
         self.train_ds = PlanningDataset(self.paths, d.train_split, image_hw=cfg.model.image_hw,
-                                        factors=cfg.model.factors, max_negatives=d.max_negatives)
+                                        factors=cfg.model.factors, max_negatives=d.max_negatives, cache=d.cache)
         self.model = DAWAM(cfg.model, self.vocab).to(self.device)
         if cfg.init_from:
             src = Path(cfg.init_from)

@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import ConfigError, add_config_args, load_config, overrides_from_args
+from pipeline.config import ConfigError, HelpFormatter, add_config_args, load_config, overrides_from_args
 
 
 def _config_arg(p: argparse.ArgumentParser, table: str) -> None:
@@ -115,7 +115,7 @@ def build_parser() -> argparse.ArgumentParser:
 
     def add(name: str, help_text: str) -> argparse.ArgumentParser:
         return sub.add_parser(name, help=help_text, description=help_text,
-                              formatter_class=argparse.ArgumentDefaultsHelpFormatter)
+                              formatter_class=HelpFormatter)
 
     # synth
     p = add("synth", "Write deterministic synthetic driving logs (MCAP, layout v1) with a rendered front camera.")

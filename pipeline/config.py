@@ -190,3 +190,12 @@ def overrides_from_args(args: argparse.Namespace, cls: type) -> dict[str, Any]:
 def field_help(text: str, **kw: Any) -> Any:
     """``dataclasses.field`` with a help string (shown by ``--help`` and in docs)."""
     return dataclasses.field(metadata={"help": text}, **kw)
+
+
+class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Shows ``(default: X)`` only where the flag itself has a default (config flags state theirs in the help)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        if action.default is None or action.default is argparse.SUPPRESS or action.default is False:
+            return action.help or ""
+        return super()._get_help_string(action)

@@ -73,6 +73,12 @@ def label_scenes(scenes: Any, trajectories: np.ndarray, mode: str = "v1") -> tup
     return np.stack(vocab_rows), np.stack(expert_rows)
 
 
+def _pdms_col() -> int:
+    from pipeline.pdm import LabelCol
+
+    return int(LabelCol.PDMS)
+
+
 @dataclass(frozen=True)
 class _Unit:
     shard: Path
@@ -104,7 +110,7 @@ def _label_one(unit: _Unit) -> dict[str, Any]:
         "split": unit.split, "vocab_file": f"labels/{unit.split}/{stem}.vocab.npy",
         "expert_file": f"labels/{unit.split}/{stem}.expert.npy", "num_scenes": len(scenes),
         "scene_ids": [s.obs.scene_id for s in scenes],
-        "expert_pdms_mean": float(expert_labels[:, -1].mean()) if len(scenes) else None,
+        "expert_pdms_mean": float(expert_labels[:, _pdms_col()].mean()) if len(scenes) else None,
     }
     atomic_write_json(done, rec)
     return rec

@@ -99,9 +99,17 @@ def _load_npz(data: bytes, where: str) -> dict[str, np.ndarray]:
         raise ShardError(f"{where}: unreadable npz member ({type(e).__name__}: {e})") from None
 
 
+def _load_npz_keys(data: bytes, keys: Sequence[str], where: str) -> dict[str, np.ndarray]:
+    try:
+        with np.load(io.BytesIO(data), allow_pickle=False) as z:
+            return {k: z[k] for k in keys}
+    except Exception as e:  # noqa: BLE001
+        raise ShardError(f"{where}: unreadable npz member ({type(e).__name__}: {e})") from None
+
+
 def decode_observation(payloads: Sequence[bytes], where: str = "<scene>") -> Observation:
     """Only the observation part (no future members are touched)."""
-    arr = _load_npz(payloads[M_NPZ], where)
+    arr = _load_npz_keys(payloads[M_NPZ], ("obs.ego_history", "obs.ego_status", "obs.driving_command"), where)
     meta = json.loads(payloads[M_JSON])
     return Observation(
         scene_id=meta["scene_id"], log_id=meta["log_id"], t0_ns=int(meta["t0_ns"]),
@@ -284,6 +292,13 @@ class SceneDataset:
 
     def __getitem__(self, i: int) -> Scene:
         return decode_scene(self._payloads(i, range(len(MEMBERS))), where=self.where(i))
+
+    def targets(self, i: int) -> tuple[Observation, np.ndarray, bytes]:
+        """(observation, expert_future (8, 3), future_jpeg) without decoding the world arrays (training reads)."""
+        p = self._payloads(i, range(len(MEMBERS)))
+        obs = decode_observation(p, where=self.where(i))
+        arr = _load_npz_keys(p[M_NPZ], ("expert_future",), self.where(i))
+        return obs, arr["expert_future"], p[M_FUTURE]
 
     def observation(self, i: int) -> Observation:
         p = self._payloads(i, (M_NPZ, M_JSON, M_CAM0, M_CAM1))

@@ -1,0 +1,76 @@
+"""The paper's Table 3 controls, matched: identical data, seed and schedule; only one config key differs per row.
+
+    python benchmarks/ablation.py --demo-dir out/demo [--steps 400] [--rows all]
+
+``--demo-dir`` is the output of ``dawam demo`` (shards, vocabulary, labels, negatives). Each row trains the tiny
+recipe from scratch and is evaluated on the test split with the PDM scorer. Rows:
+
+| row | future | hard negatives |
+|---|---|---|
+| no_future | none | on |
+| shared_global | shared_global | on |
+| current_latent | current_latent | on |
+| action_conditioned_no_hn | action_conditioned | off |
+| action_conditioned (DA-WAM) | action_conditioned | on |
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+ROWS = {
+    "no_future": {"model.future": "none"},
+    "shared_global": {"model.future": "shared_global"},
+    "current_latent": {"model.future": "current_latent"},
+    "action_conditioned_no_hn": {"model.future": "action_conditioned", "hard_negatives": "off"},
+    "action_conditioned": {"model.future": "action_conditioned"},
+}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--demo-dir", type=Path, required=True, help="output directory of `dawam demo`")
+    ap.add_argument("--out", type=Path, default=None, help="where the runs go (default DEMO_DIR/ablation)")
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--rows", default="all", help="comma-separated row names or 'all'")
+    args = ap.parse_args()
+
+    from dawam.evaluate import evaluate
+    from dawam.recipes import tiny_cpu
+    from dawam.trainer import Trainer
+    from pipeline.label_stage import LabelTable
+
+    d = args.demo_dir
+    vocab = sorted((d / "bank").glob("vocab_*.npy"))[0]
+    out = args.out or d / "ablation"
+    rows = list(ROWS) if args.rows == "all" else args.rows.split(",")
+    table = {}
+    labels = LabelTable(d / "labels")
+    for name in rows:
+        sets = {"data.shards": str(d / "shards"), "data.vocab": str(vocab), "data.labels": str(d / "labels"),
+                "data.negatives": str(d / "negatives"), "out_dir": str(out / name), "seed": args.seed,
+                "optim.max_steps": args.steps, "val_every": max(1, args.steps // 4), "log_every": 50}
+        sets.update(ROWS[name])
+        t0 = time.perf_counter()
+        trainer = Trainer(tiny_cpu(**sets), log=lambda *a: None)
+        trainer.fit()
+        from dawam.cli import load_run
+
+        model, cfg, v = load_run(out / name, "best")
+        res = evaluate(model, d / "shards", "test", v, image_hw=cfg.model.image_hw, label_table=labels,
+                       baselines=False)
+        table[name] = res.table["dawam"] | {"train_s": time.perf_counter() - t0}
+        print(f"{name:<28} PDMS {table[name]['PDMS']:.1f}  ({table[name]['train_s']:.0f} s)", flush=True)
+    cols = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
+    print(f"\n{'variant':<28}" + "".join(f"{c:>8}" for c in cols))
+    for name, vals in table.items():
+        print(f"{name:<28}" + "".join(f"{vals[c]:>8.1f}" for c in cols))
+    (out / "ablation.json").write_text(json.dumps(table, indent=2))
+
+
+if __name__ == "__main__":
+    main()

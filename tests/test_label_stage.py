@@ -1,0 +1,86 @@
+"""The label stage: outputs, resume, identical results on the process and Ray backends, the CLI entry points."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from pipeline.cli import main as pipe_main
+from pipeline.label_stage import LabelStageConfig, LabelTable, load_trajectories, run_label
+from pipeline.pdm import LabelCol
+from tests.conftest import SHARED_DATA, make_straight_log, write_shard_dir
+
+
+@pytest.fixture(scope="module")
+def shard_dir(tmp_path_factory):
+    root = tmp_path_factory.mktemp("lab")
+    write_shard_dir(root / "shards", [make_straight_log(log_id="a"), make_straight_log(log_id="b", speed_mps=4.0)])
+    t = 0.5 * np.arange(1, 9)
+    vocab = np.stack([np.stack([v * t, np.full(8, y), np.zeros(8)], -1) for v in (0.0, 4.0, 8.0, 12.0)
+                      for y in (0.0, 3.5, 7.0)]).astype(np.float32)
+    np.save(root / "vocab.npy", vocab)
+    return root
+
+
+def test_labels_written_resumable_and_looked_up(shard_dir, tmp_path):
+    out = tmp_path / "labels"
+    man = run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
+    assert man["counts"]["scenes"] == 8 and man["counts"]["candidates"] == 12
+    assert man["columns"][: 7] == ["NC", "DAC", "DDC", "EP", "TTC", "C", "PDMS"]
+    files = sorted(out.rglob("*.npy"))
+    before = {p: p.read_bytes() for p in files}
+    table = LabelTable(out)
+    sid = man["shards"][0]["scene_ids"][0]
+    lab = table.vocab_labels(sid)
+    assert lab.shape == (12, len(LabelCol))
+    # moving to y = 7 m leaves the road (the drivable area ends at 5.25 m): DAC 0, hence PDMS 0. (The v = 0 entry
+    # is not off-road: the tracker brakes from the ego's speed and never gets there.)
+    assert np.all(lab[5::3, LabelCol.DAC] == 0) and np.all(lab[5::3, LabelCol.PDMS] == 0)
+    assert np.all(lab[0::3, LabelCol.DAC] == 1)
+    assert table.expert_labels(sid)[LabelCol.PDMS] > 0.5
+    (out / "labels" / "train" / "a.done.json").unlink()
+    run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
+    assert {p: p.read_bytes() for p in sorted(out.rglob("*.npy"))} == before
+
+
+@pytest.mark.slow
+def test_ray_backend_gives_identical_labels(shard_dir, tmp_path):
+    pytest.importorskip("ray")
+    a, b = tmp_path / "a", tmp_path / "b"
+    run_label(shard_dir / "shards", shard_dir / "vocab.npy", a, LabelStageConfig(workers=2, backend="process"))
+    run_label(shard_dir / "shards", shard_dir / "vocab.npy", b, LabelStageConfig(workers=1, backend="ray"))
+    for p in sorted(a.rglob("*.npy")):
+        assert p.read_bytes() == (b / p.relative_to(a)).read_bytes()
+
+
+def test_bad_trajectory_files(tmp_path):
+    np.save(tmp_path / "bad.npy", np.zeros((4, 8)))
+    with pytest.raises(ValueError, match="K×T×3"):
+        load_trajectories(tmp_path / "bad.npy")
+    (tmp_path / "junk.npy").write_bytes(b"not numpy")
+    with pytest.raises(ValueError, match="junk.npy"):
+        load_trajectories(tmp_path / "junk.npy")
+    with pytest.raises(FileNotFoundError):
+        load_trajectories(tmp_path / "missing.npy")
+
+
+def test_label_cli(shard_dir, tmp_path, capsys):
+    rc = pipe_main(["label", str(shard_dir / "shards"), "--vocab", str(shard_dir / "vocab.npy"), "--out",
+                    str(tmp_path / "l")])
+    assert rc == 0
+    assert json.loads((tmp_path / "l" / "manifest.json").read_text())["counts"]["shards_labelled"] == 2
+
+
+def test_score_scene_cli_on_golden(tmp_path):
+    scene = SHARED_DATA / "navsim_golden" / "straight_scene.npz"
+    if not scene.exists():
+        pytest.skip(f"{scene} not available")
+    out = tmp_path / "o.npz"
+    assert pipe_main(["score-scene", str(scene), "--out", str(out)]) == 0
+    got = np.load(out)
+    want = np.load(SHARED_DATA / "navsim_golden" / "straight_navsim_labels.npz")
+    for k in ("nc", "dac", "ttc", "c"):
+        np.testing.assert_array_equal(got[k], want[k], err_msg=k)
+    np.testing.assert_allclose(got["pdms"], want["pdms"], atol=1e-3)
