@@ -81,3 +81,22 @@ def test_online_negatives_and_scorer_only_stage(data_dir, tmp_path):
     after = s2.model.state_dict()
     changed = {k for k in before if not torch.equal(before[k], after[k])}
     assert changed and all(k.startswith("scorer.") for k in changed)
+
+
+def test_eval_and_plan_cli(data_dir, tmp_path, capsys):
+    from dawam.cli import main as dawam_main
+
+    run = tmp_path / "run"
+    Trainer(_cfg(data_dir, run, **{"optim.max_steps": 2})).fit()
+    assert dawam_main(["eval", "--run", str(run), "--split", "val", "--out", str(tmp_path / "ev")]) == 0
+    text = capsys.readouterr().out
+    for m in ("dawam", "constant_velocity", "expert", "oracle_vocab"):
+        assert m in text
+    table = json.loads((tmp_path / "ev" / "table.json").read_text())
+    assert table["num_scenes"] == 4
+    assert (tmp_path / "ev" / "per_scene.csv").read_text().count("\n") == 5
+    assert dawam_main(["plan", "--run", str(run), "--scene", f"{data_dir / 'shards'}:0"]) == 0
+    doc = json.loads(capsys.readouterr().out)
+    assert len(doc["candidates"]) == 8 and 0 <= doc["chosen_index"] < 8
+    assert len(doc["trajectory"]) == 8 and doc["latency_ms"] > 0
+    assert set(doc["candidates"][0]["factors"]) == {"NC", "DAC", "EP", "TTC", "C"}
