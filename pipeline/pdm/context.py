@@ -1,0 +1,225 @@
+"""Per-scene context for the PDM labeler, built once and reused for any number of candidate sets.
+
+Everything is moved into the scene's t0 rear-axle frame (ego at the origin, heading 0); scenes from our shards already
+are in that frame, the NAVSIM golden scene is global. The map selection (NAVSIM: every polygon intersecting an
+axis-aligned +-100 m square around the t0 ego box centre) is done in the *input* frame, so a global-frame scene is
+filtered exactly as NAVSIM does it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Literal
+
+import numpy as np
+
+from pipeline.pdm.collision import STOPPED_SPEED_MPS, AgentTracks, FclNarrowphase, boxes_intersect
+from pipeline.pdm.geometry import PolygonGrid, PolygonSet, polygon_intersects_aabb
+from pipeline.pdm.metrics import Polyline
+from pipeline.pdm.simulate import initial_state, resample_poses, simulate
+from pipeline.types import (AGENT_FRAMES, AGENT_TYPES, DRIVABLE_LAYERS, LANE_LAYERS, MAP_LAYERS, OBJECT_TYPES,
+                            PACIFICA, EgoSpec, PlainScene, SceneAgentCol)
+
+Mode = Literal["v1", "v2"]
+MAP_RADIUS_M = 100.0
+V1_FRAMES = AGENT_FRAMES  # 0 .. 5.0 s
+V2_FRAMES = 41  # 0 .. 4.0 s
+SIM_TIMES_S = np.round(np.arange(41) * 0.1, 10)
+
+
+@dataclass(frozen=True)
+class ReferenceInfo:
+    """The scene's EP reference, simulated and scored once (spec §2.5: pairwise normalisation)."""
+
+    states: np.ndarray  # (1, 41, 11) simulated states
+    source: str  # "given" or "pdm_closed_style"
+    raw_progress_m: float
+    masked_progress_m: float
+    labels: dict  # the reference's own factor values (nc, dac, ddc, ttc, c, ...)
+
+
+@dataclass(frozen=True)
+class SceneContext:
+    """Scene data in the t0 rear-axle frame plus precomputed map structures.
+
+    Attributes:
+        mode: "v1" (PDMS, default) or "v2" (EPDMS without EC).
+        ego: ego dimensions.
+        init_state: (11,) t0 simulation state (:class:`pipeline.pdm.simulate.StateCol`).
+        tracks: agents per 0.1 s frame (v1: up to 51 frames, v2: 41).
+        agent_tokens: (N,) str track ids (column order of the input scene).
+        polys: map polygons within the selection square; ``poly_layer``/``poly_id`` (M,) str.
+        grid: point-in-polygon acceleration structure over ``polys``.
+        drivable, lanes, route_lanes, intersections: (M,) bool polygon groups.
+        centerline: the route centerline (progress, LK).
+        world_from_local: (3,) pose x, y, yaw of the local frame in the input scene frame.
+        reference: the EP reference (None only while the context is being built).
+        ego_history: optional (H, 11) history states for v2 HC (None: HC = 1, as NAVSIM without history).
+    """
+
+    mode: Mode
+    ego: EgoSpec
+    init_state: np.ndarray
+    tracks: AgentTracks
+    agent_tokens: np.ndarray
+    polys: PolygonSet
+    poly_layer: np.ndarray
+    poly_id: np.ndarray
+    grid: PolygonGrid
+    drivable: np.ndarray
+    lanes: np.ndarray
+    route_lanes: np.ndarray
+    intersections: np.ndarray
+    centerline: Polyline
+    world_from_local: np.ndarray
+    reference: ReferenceInfo | None = None
+    ego_history: np.ndarray | None = None
+
+    @property
+    def ttc_steps(self) -> int:
+        """Ego steps evaluated by TTC: v1 all 41, v2 0..31 (its observation has 41 frames)."""
+        return 41 if self.mode == "v1" else 41 - 9
+
+
+def _to_local(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
+    c, s = np.cos(origin[2]), np.sin(origin[2])
+    d = xy - origin[:2]
+    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
+
+
+def _rot_local(v: np.ndarray, yaw: float) -> np.ndarray:
+    c, s = np.cos(yaw), np.sin(yaw)
+    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
+
+
+def _tracks_from_scene(scene: PlainScene, origin: np.ndarray, n_frames: int, source: str) -> AgentTracks:
+    st = scene.agent_states[:n_frames]
+    valid = scene.agent_valid[:n_frames].copy()
+    tokens = scene.agent_tokens
+    types = scene.agent_types
+    pad = (tokens == "") | (types == "")
+    valid[:, pad] = False
+    bad = sorted({t for t, p in zip(types, pad) if not p and t not in OBJECT_TYPES})
+    if bad:
+        raise ValueError(f"{source}: agent_types has unknown object types {bad}; expected one of {OBJECT_TYPES}")
+    center = _to_local(st[..., [SceneAgentCol.CX, SceneAgentCol.CY]], origin)
+    yaw = st[..., SceneAgentCol.YAW] - origin[2]
+    vel = _rot_local(st[..., [SceneAgentCol.VX, SceneAgentCol.VY]], origin[2])
+    hl = 0.5 * st[..., SceneAgentCol.LENGTH]
+    hw = 0.5 * st[..., SceneAgentCol.WIDTH]
+    if np.any((hl[valid] <= 0) | (hw[valid] <= 0)):
+        raise ValueError(f"{source}: agent_states has non-positive box sizes for valid agents")
+    is_agent = np.isin(types, AGENT_TYPES)
+    # NAVSIM's unique_objects keep the object as first seen: its speed decides "stopped" for the whole horizon.
+    first = np.argmax(valid, axis=0)
+    n = np.arange(valid.shape[1])
+    first_speed = np.hypot(vel[first, n, 0], vel[first, n, 1])
+    stopped = ~is_agent | (first_speed <= STOPPED_SPEED_MPS)
+    center = np.where(valid[..., None], center, 0.0)
+    hl = np.where(valid, hl, 0.0)
+    hw = np.where(valid, hw, 0.0)
+    return AgentTracks(center_xy=center, yaw=np.where(valid, yaw, 0.0), half_length=hl, half_width=hw, valid=valid,
+                       is_agent_type=is_agent, stopped=stopped)
+
+
+def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v1",
+                  reference_poses: np.ndarray | None = None, reference_times_s: np.ndarray | None = None,
+                  ego_history: np.ndarray | None = None, source: str = "<scene>") -> SceneContext:
+    """Build the per-scene context.
+
+    Args:
+        scene: plain-array scene (any metric frame; shards use the t0 rear-axle frame).
+        ego: ego dimensions (default: Pacifica, NAVSIM's ego).
+        mode: "v1" (NAVSIM v1.1 PDMS) or "v2" (EPDMS without EC).
+        reference_poses: optional (R, 3) rear-axle poses of the EP reference in the *scene* frame at
+            ``reference_times_s`` (R,) seconds after t0 (the golden ``ref_poses``/``ref_times``); the t0 ego pose is
+            prepended. None: the built-in PDM-Closed-style planner (:mod:`pipeline.pdm.reference`).
+        ego_history: optional (H, 11) v2 history states in the local frame for HC.
+        source: name used in error messages.
+    """
+    if mode not in ("v1", "v2"):
+        raise ValueError(f"{source}: mode must be 'v1' or 'v2', got {mode!r}")
+    origin = scene.ego[:3].astype(np.float64)
+    n_frames = min(scene.agent_states.shape[0], V1_FRAMES if mode == "v1" else V2_FRAMES)
+    if n_frames < V2_FRAMES:
+        raise ValueError(f"{source}: agent_states has {scene.agent_states.shape[0]} frames; need >= 41 (0..4 s)")
+    tracks = _tracks_from_scene(scene, origin, n_frames, source)
+
+    # Map selection in the input frame: polygons intersecting the +-100 m square around the t0 ego box centre.
+    c0 = origin[:2] + ego.rear_axle_to_center_m * np.array([np.cos(origin[2]), np.sin(origin[2])])
+    rings, layers, ids = [], [], []
+    unknown = sorted(set(scene.map_poly_layer.tolist()) - set(MAP_LAYERS))
+    if unknown:
+        raise ValueError(f"{source}: map_poly_layer has unknown layers {unknown}; expected {MAP_LAYERS}")
+    for m in range(len(scene.map_poly_layer)):
+        layer = str(scene.map_poly_layer[m])
+        if layer not in DRIVABLE_LAYERS + LANE_LAYERS:
+            continue  # CROSSWALK: not used by any label
+        ring = scene.polygon(m)
+        if np.all(ring[0] == ring[-1]):
+            ring = ring[:-1]  # tolerate closed rings
+        if not polygon_intersects_aabb(ring, c0[0] - MAP_RADIUS_M, c0[1] - MAP_RADIUS_M, c0[0] + MAP_RADIUS_M,
+                                       c0[1] + MAP_RADIUS_M):
+            continue
+        rings.append(_to_local(ring, origin))
+        layers.append(layer)
+        ids.append(str(scene.map_poly_id[m]))
+    layers_a = np.array(layers, dtype=str)
+    ids_a = np.array(ids, dtype=str)
+    polys = PolygonSet.from_rings(rings)
+    grid = PolygonGrid(polys, rings, cell_m=0.5)
+    lanes = np.isin(layers_a, LANE_LAYERS)
+    route = lanes & np.isin(ids_a, scene.route_lane_ids.astype(str))
+    cl = _to_local(scene.centerline[:, :2], origin)
+    try:
+        centerline = Polyline(cl)
+    except ValueError as e:
+        raise ValueError(f"{source}: 'centerline': {e}") from None
+    ego_vel = scene.ego[3:7].astype(np.float64)
+    init = initial_state(ego_vel)
+
+    if mode == "v2":
+        # v2 log replay deletes every agent whose box overlaps the ego at t0.
+        a0 = np.nonzero(tracks.valid[0])[0]
+        if a0.size:
+            ec = np.array([[ego.rear_axle_to_center_m, 0.0]])
+            hit = boxes_intersect(np.repeat(ec, a0.size, 0), np.zeros(a0.size), ego.length_m / 2, ego.width_m / 2,
+                                  tracks.center_xy[0, a0], tracks.yaw[0, a0], tracks.half_length[0, a0],
+                                  tracks.half_width[0, a0], FclNarrowphase())
+            if hit.any():
+                valid = tracks.valid.copy()
+                valid[:, a0[hit]] = False
+                tracks = dataclasses.replace(tracks, valid=valid)
+
+    ctx = SceneContext(mode=mode, ego=ego, init_state=init, tracks=tracks, agent_tokens=scene.agent_tokens,
+                       polys=polys, poly_layer=layers_a, poly_id=ids_a, grid=grid,
+                       drivable=np.isin(layers_a, DRIVABLE_LAYERS), lanes=lanes, route_lanes=route,
+                       intersections=layers_a == "INTERSECTION", centerline=centerline, world_from_local=origin,
+                       ego_history=ego_history)
+
+    from pipeline.pdm import reference as _reference  # local import: reference scores with the scorer
+    from pipeline.pdm.score import evaluate_states
+
+    if reference_poses is not None:
+        if reference_times_s is None or len(reference_times_s) != len(reference_poses):
+            raise ValueError(f"{source}: reference_times_s must be given with reference_poses, same length")
+        rp = np.asarray(reference_poses, np.float64)
+        local = np.concatenate([_to_local(rp[:, :2], origin), (rp[:, 2] - origin[2])[:, None]], axis=1)
+        poses = np.concatenate([np.zeros((1, 3)), local], axis=0)[None]
+        times = np.concatenate([[0.0], np.asarray(reference_times_s, np.float64)])
+        ref_xyh = resample_poses(poses, times, SIM_TIMES_S)
+        ref_states = simulate(ref_xyh, init, ego)
+        src = "given"
+    else:
+        ref_states = _reference.plan_reference(ctx)
+        src = "pdm_closed_style"
+    ev = evaluate_states(ctx, ref_states)
+    masked = float(ev["progress_raw_m"][0] * ev["multiplier"][0])
+    info = ReferenceInfo(states=ref_states, source=src, raw_progress_m=float(ev["progress_raw_m"][0]),
+                         masked_progress_m=masked, labels={k: float(v[0]) for k, v in ev.items()
+                                                           if isinstance(v, np.ndarray) and v.shape == (1,)})
+    return dataclasses.replace(ctx, reference=info)
+
+
+__all__ = ["SceneContext", "ReferenceInfo", "build_context", "Mode"]
