@@ -128,6 +128,7 @@ def main(argv: list[str] | None = None) -> None:
           + f"; FCL narrowphase calls {tm['fcl_calls']}")
     print(f"  label stats: NC<1 {np.mean(lab.nc < 1):.2f}, DAC=0 {np.mean(lab.dac == 0):.2f}, "
           f"TTC=0 {np.mean(lab.ttc == 0):.2f}, C=0 {np.mean(lab.c == 0):.2f}, mean PDMS {lab.pdms.mean():.3f}")
+    av2_benchmark(cands, a.repeat)
     if a.quick:
         return
     print("growth with K (agents fixed; stage split in wall seconds):")
@@ -140,6 +141,36 @@ def main(argv: list[str] | None = None) -> None:
         c = build_context(synthetic_scene(n, np.random.default_rng(n)))
         s, t = timed(c, cands, 1)
         print(f"  N={n:4d}: {s:.3f} CPU s  ({a.k / s:,.0f} cand/s)  nc {t['collision']:.3f} ttc {t['ttc']:.3f} fcl {t['fcl_calls']}")
+
+
+def av2_benchmark(cands: np.ndarray, repeat: int) -> None:
+    """The same vocabulary on the real Argoverse 2 scenes (../shared/data/av2), when present."""
+    root = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "av2"
+    try:
+        from pipeline.av2 import import_av2_log
+        from pipeline.scenes import cut_scenes
+    except ImportError:
+        return
+    logs = sorted(p for p in root.iterdir() if p.is_dir()) if root.exists() else []
+    if not logs:
+        print("AV2: ../shared/data/av2 not found, skipped")
+        return
+    try:
+        scenes = [s for d in logs for s in cut_scenes(import_av2_log(d))[0][::6]]
+    except ImportError as e:  # pyarrow missing
+        print(f"AV2: skipped ({e})")
+        return
+    ctx_s, score_s, n_agents = [], [], []
+    for sc in scenes:
+        c0 = time.process_time()
+        ctx = build_context(sc.world, ego=sc.ego_spec)
+        ctx_s.append(time.process_time() - c0)
+        sec, _ = timed(ctx, cands, max(1, repeat - 1))
+        score_s.append(sec)
+        n_agents.append(int(sc.world.agent_valid.any(0).sum()))
+    k = len(cands)
+    print(f"AV2: {len(scenes)} scenes ({np.mean(n_agents):.0f} agents on average): context {np.mean(ctx_s):.3f} CPU s, "
+          f"K={k} {np.mean(score_s):.3f} CPU s/scene = {k / np.mean(score_s):,.0f} candidates/s/core")
 
 
 if __name__ == "__main__":

@@ -16,7 +16,7 @@ import numpy as np
 
 from pipeline.common import atomic_save_npy, atomic_write_json, eprint, read_manifest, sha256_file, write_manifest
 from pipeline.config import field_help, to_dict
-from pipeline.parallel import map_units
+from pipeline.parallel import collect, map_units
 from pipeline.shard import iter_shard, list_shards
 
 LABEL_FORMAT_VERSION = 1
@@ -129,13 +129,7 @@ def run_label(shard_dir: str | Path, vocab: str | Path, out_dir: str | Path, cfg
     units = [_Unit(s.path, s.split, out_dir, vocab, vocab_sha, cfg.mode, cfg.force) for s in shards]
     results = map_units(_label_one, units, workers=cfg.workers, backend=cfg.backend or None, desc="label",
                         unit="shard")
-    entries, rejected = [], []
-    for u, r in zip(units, results):
-        if r.ok and r.value:
-            entries.append({k: v for k, v in r.value.items() if k != "resumed"})
-        else:
-            rejected.append({"input": str(u.shard), "reason": r.error})
-            eprint(f"label: failed {u.shard}: {r.error}")
+    entries, rejected, resumed = collect(results, [u.shard for u in units], "label")
     n_scenes = sum(e["num_scenes"] for e in entries)
     pdms = [e["expert_pdms_mean"] * e["num_scenes"] for e in entries if e["expert_pdms_mean"] is not None]
     counts = {"shards": len(shards), "shards_labelled": len(entries), "scenes": n_scenes,
@@ -151,7 +145,6 @@ def run_label(shard_dir: str | Path, vocab: str | Path, out_dir: str | Path, cfg
                "shard_dir": str(shard_dir), "shard_manifest_counts": src.get("counts", {}),
                "shards": entries},
     )
-    resumed = sum(1 for r in results if r.ok and r.value and r.value.get("resumed"))
     eprint(f"label: {n_scenes} scenes × {traj.shape[0]} candidates in {len(entries)}/{len(shards)} shards "
            f"({resumed} already done), expert mean PDMS {counts['expert_pdms_mean'] or float('nan'):.3f} -> {out_dir}")
     return read_manifest(out_dir)

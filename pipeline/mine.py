@@ -46,7 +46,7 @@ import numpy as np
 
 from pipeline.common import atomic_path, atomic_write_json, eprint, read_manifest, sha256_file, write_manifest
 from pipeline.config import field_help, to_dict
-from pipeline.parallel import map_units
+from pipeline.parallel import collect, map_units
 from pipeline.shard import iter_shard, list_shards
 from pipeline.types import FUTURE_POSES, LOG_DT_S, Scene
 
@@ -554,13 +554,7 @@ def run_mine(shard_dir: str | Path, bank_dir: str | Path, out_dir: str | Path, c
     units = [_Unit(s.path, s.split, out_dir, bank_dir, cfg) for s in shards]
     results = map_units(_mine_one, units, workers=cfg.workers, backend=cfg.backend or None, desc="mine",
                         unit="shard")
-    entries, rejected = [], []
-    for u, r in zip(units, results):
-        if r.ok and r.value:
-            entries.append({k: v for k, v in r.value.items() if k != "resumed"})
-        else:
-            rejected.append({"input": str(u.shard), "reason": r.error})
-            eprint(f"mine: failed {u.shard}: {r.error}")
+    entries, rejected, resumed = collect(results, [u.shard for u in units], "mine")
     n_scenes = sum(e["num_scenes"] for e in entries)
     per_kind = {n: sum(e["counts"]["per_kind"][n] for e in entries) for n in FAILURE_NAMES}
     n_neg = sum(e["counts"]["negatives"] for e in entries)
@@ -588,7 +582,6 @@ def run_mine(shard_dir: str | Path, bank_dir: str | Path, out_dir: str | Path, c
                "fraction_scenes_with_negatives": (with_neg / n_scenes) if n_scenes else None,
                "shards": entries},
     )
-    resumed = sum(1 for r in results if r.ok and r.value and r.value.get("resumed"))
     mix = ", ".join(f"{n} {c}" for n, c in per_kind.items() if c)
     eprint(f"mine: {n_neg} negatives in {with_neg}/{n_scenes} scenes "
            f"({100.0 * with_neg / max(n_scenes, 1):.0f}%) from {len(entries)}/{len(shards)} shards "

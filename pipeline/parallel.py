@@ -86,5 +86,24 @@ def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, bac
     return [r for r in results if r is not None]
 
 
-def summarize_failures(results: Sequence[UnitResult[Any]], names: Sequence[str]) -> list[dict[str, str]]:
-    return [{"input": str(names[r.index]), "reason": r.error} for r in results if not r.ok]
+def collect(results: Sequence[UnitResult[Any]], names: Sequence[Any], stage: str
+            ) -> tuple[list[Any], list[dict[str, str]], int]:
+    """Split unit results into (values of the good units, ``rejected`` manifest entries, units resumed).
+
+    A value that is a dict with ``"resumed": True`` counts as resumed (the flag is dropped from the value). Failures
+    are reported on stderr as they are collected.
+    """
+    from pipeline.common import eprint
+
+    values, rejected, resumed = [], [], 0
+    for r in results:
+        if r.ok and r.value is not None:
+            v = r.value
+            if isinstance(v, dict):
+                resumed += bool(v.get("resumed"))
+                v = {k: x for k, x in v.items() if k != "resumed"}
+            values.append(v)
+        else:
+            rejected.append({"input": str(names[r.index]), "reason": r.error})
+            eprint(f"{stage}: failed {names[r.index]}: {r.error}")
+    return values, rejected, resumed

@@ -9,7 +9,6 @@ import pytest
 
 from dawam.recipes import tiny_cpu
 from dawam.trainer import Trainer
-from tests.conftest import make_straight_log, write_shard_dir
 
 
 @pytest.fixture(scope="module")
