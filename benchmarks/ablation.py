@@ -17,6 +17,7 @@ recipe from scratch and is evaluated on the test split with the PDM scorer. Rows
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import time
 from pathlib import Path
@@ -37,6 +38,7 @@ def main() -> None:
     ap.add_argument("--steps", type=int, default=400)
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--rows", default="all", help="comma-separated row names or 'all'")
+    ap.add_argument("--threads", type=int, default=2, help="torch threads per run")
     args = ap.parse_args()
 
     from dawam.evaluate import evaluate
@@ -53,7 +55,8 @@ def main() -> None:
     for name in rows:
         sets = {"data.shards": str(d / "shards"), "data.vocab": str(vocab), "data.labels": str(d / "labels"),
                 "data.negatives": str(d / "negatives"), "out_dir": str(out / name), "seed": args.seed,
-                "optim.max_steps": args.steps, "val_every": max(1, args.steps // 4), "log_every": 50}
+                "optim.max_steps": args.steps, "val_every": max(1, args.steps // 4), "log_every": 50,
+                "threads": args.threads}
         sets.update(ROWS[name])
         t0 = time.perf_counter()
         trainer = Trainer(tiny_cpu(**sets), log=lambda *a: None)
@@ -61,14 +64,19 @@ def main() -> None:
         from dawam.cli import load_run
 
         model, cfg, v = load_run(out / name, "best")
-        res = evaluate(model, d / "shards", "test", v, image_hw=cfg.model.image_hw, label_table=labels,
-                       baselines=False)
-        table[name] = res.table["dawam"] | {"train_s": time.perf_counter() - t0}
-        print(f"{name:<28} PDMS {table[name]['PDMS']:.1f}  ({table[name]['train_s']:.0f} s)", flush=True)
+        train_s = time.perf_counter() - t0
+        # the recipe's selection rule, and the paper's pure argmax s_hat (plan_prior_weight = 0)
+        for w in sorted({cfg.model.plan_prior_weight, 0.0}, reverse=True):
+            model.cfg = dataclasses.replace(cfg.model, plan_prior_weight=w)
+            res = evaluate(model, d / "shards", "test", v, image_hw=cfg.model.image_hw, label_table=labels,
+                           baselines=False)
+            key = name if w == cfg.model.plan_prior_weight else f"{name} (argmax s_hat)"
+            table[key] = res.table["dawam"] | {"train_s": train_s}
+            print(f"{key:<40} PDMS {table[key]['PDMS']:.1f}  (trained in {train_s:.0f} s)", flush=True)
     cols = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
-    print(f"\n{'variant':<28}" + "".join(f"{c:>8}" for c in cols))
+    print(f"\n{'variant':<40}" + "".join(f"{c:>8}" for c in cols))
     for name, vals in table.items():
-        print(f"{name:<28}" + "".join(f"{vals[c]:>8.1f}" for c in cols))
+        print(f"{name:<40}" + "".join(f"{vals[c]:>8.1f}" for c in cols))
     (out / "ablation.json").write_text(json.dumps(table, indent=2))
 
 

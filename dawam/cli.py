@@ -105,13 +105,16 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     with torch.no_grad():
         cands = out.candidates[0].cpu().numpy().round(3).tolist()
         scores = out.scores[0].cpu().numpy().round(4).tolist()
+        utility = out.utility[0].cpu().numpy().round(4).tolist()
         factors = out.factors[0].cpu().numpy().round(4).tolist()
     doc = {
         "scene_id": obs.scene_id, "chosen_index": int(out.index[0]),
         "trajectory": out.trajectory[0].cpu().numpy().round(3).tolist(),
-        "candidates": [{"index": i, "vocab_index": int(out.proposal_indices[0, i]) if out.proposal_indices is not None
-                        else None, "utility": scores[i], "factors": dict(zip(cfg.model.factors, factors[i])),
-                        "poses": cands[i]} for i in range(len(cands))],
+        "candidates": [{"index": i,
+                        "vocab_index": int(out.proposal_indices[0, i]) if out.proposal_indices is not None else None,
+                        "utility": utility[i], "selection_score": scores[i],
+                        "factors": dict(zip(cfg.model.factors, factors[i])), "poses": cands[i]}
+                       for i in range(len(cands))],
         "latency_ms": round(latency, 2), "device": args.device,
     }
     print(json.dumps(doc, indent=1))

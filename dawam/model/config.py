@@ -93,6 +93,9 @@ class ModelConfig:
     # --- proposals ---
     num_candidates: int = field_help("top-N vocabulary entries kept as candidates (1..64)", default=32)
     proposal_depth: int = field_help("cross-attention blocks of the proposal scorer", default=1)
+    plan_prior_weight: float = field_help(
+        "inference: pick argmax s_hat_i + w * log p_proposal(i) over proposed candidates; 0 = the paper's argmax "
+        "s_hat_i. A Hydra-style imitation prior that helps small models whose scorer overfits", default=0.0)
 
     def __post_init__(self) -> None:
         h, w = self.image_hw
@@ -117,6 +120,8 @@ class ModelConfig:
             raise ValueError(f"continuous_factors {sorted(unknown)} are not in factors {self.factors}")
         if self.target_clip == "image" and not self.vit_image_patch_embed:
             raise ValueError("target_clip='image' needs vit_image_patch_embed=True")
+        if self.plan_prior_weight < 0:
+            raise ValueError("plan_prior_weight must be >= 0")
         if self.lora_rank < 1:
             raise ValueError("lora_rank must be >= 1")
 

@@ -99,8 +99,10 @@ class ModelOutput:
 
 @dataclass
 class PlanOutput:
-    """trajectory (B, T, 3) chosen; index (B,) into candidates; candidates (B, N, T, 3); scores (B, N);
-    factors (B, N, F) probabilities; proposal_indices (B, N) vocabulary indices (None for given candidates)."""
+    """trajectory (B, T, 3) chosen; index (B,) into candidates; candidates (B, N, T, 3); scores (B, N) the
+    selection scores (utility logits, plus the proposal prior when ``plan_prior_weight`` > 0); utility (B, N) the
+    scorer's utility logits s_hat; factors (B, N, F) probabilities; proposal_indices (B, N) vocabulary indices (None
+    for given candidates)."""
 
     trajectory: torch.Tensor
     index: torch.Tensor
@@ -108,6 +110,7 @@ class PlanOutput:
     scores: torch.Tensor
     factors: torch.Tensor
     proposal_indices: torch.Tensor | None
+    utility: torch.Tensor | None = None
 
 
 def _as_vocab(vocabulary: torch.Tensor | np.ndarray | None) -> torch.Tensor | None:
@@ -303,19 +306,24 @@ class DAWAM(nn.Module):
         """Inference: (proposals ->) per-candidate futures and scores -> argmax s_hat over valid candidates."""
         enc = self.encode(inp)
         prop_idx = None
+        prior = None
         if candidates is None:
             prop = self.propose(enc, k)
             candidates, prop_idx = prop.candidates, prop.indices
+            if self.cfg.plan_prior_weight > 0:
+                prior = torch.gather(torch.log_softmax(prop.logits.float(), -1), 1, prop_idx)
         out = self.score(enc, candidates, candidate_valid, with_target=False)
         scores = out.scores
+        if prior is not None:
+            scores = scores.float() + self.cfg.plan_prior_weight * prior
         if candidate_valid is not None:
             if not bool(candidate_valid.any(dim=1).all()):
                 raise ValueError("plan: every scene needs at least one valid candidate")
             scores = scores.masked_fill(~candidate_valid, float("-inf"))
         best = scores.argmax(dim=1)
         rows = torch.arange(candidates.shape[0], device=candidates.device)
-        return PlanOutput(trajectory=candidates[rows, best], index=best, candidates=candidates, scores=out.scores,
-                          factors=out.factor_probs, proposal_indices=prop_idx)
+        return PlanOutput(trajectory=candidates[rows, best], index=best, candidates=candidates, scores=scores,
+                          factors=out.factor_probs, proposal_indices=prop_idx, utility=out.scores)
 
     # ------------------------------------------------------------------ training utilities
     @torch.no_grad()
