@@ -106,6 +106,8 @@ class PolygonSet:
         ax, ay, bx, by: (M, E) edge endpoints; padding repeats the last real vertex (a degenerate edge that can only
             report "on boundary" for a point equal to that real vertex, which is correct).
         bbox: (M, 4) ``xmin, ymin, xmax, ymax``.
+        n_edges: (M,) real edge count of each polygon (pair tests only look at that many columns, bucketed by powers
+            of two, so a 300-vertex road polygon does not make every 4-vertex lane test 300 edges).
     """
 
     ax: np.ndarray
@@ -113,6 +115,7 @@ class PolygonSet:
     bx: np.ndarray
     by: np.ndarray
     bbox: np.ndarray
+    n_edges: np.ndarray
 
     @staticmethod
     def from_rings(rings: list[np.ndarray]) -> PolygonSet:
@@ -131,7 +134,7 @@ class PolygonSet:
             ax[i, n:] = bx[i, n:] = r[-1, 0]
             ay[i, n:] = by[i, n:] = r[-1, 1]
             bbox[i] = [r[:, 0].min(), r[:, 1].min(), r[:, 0].max(), r[:, 1].max()]
-        return PolygonSet(ax, ay, bx, by, bbox)
+        return PolygonSet(ax, ay, bx, by, bbox, np.array([len(r) for r in rings], np.int64))
 
     @property
     def num(self) -> int:
@@ -140,18 +143,28 @@ class PolygonSet:
     def contains_pairs(self, px: np.ndarray, py: np.ndarray, poly: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
         """Strict-interior test of point ``(px[i], py[i])`` against polygon ``poly[i]`` for 1-D pair arrays."""
         out = np.zeros(px.shape[0], bool)
-        for lo in range(0, px.shape[0], chunk):
-            sl = slice(lo, lo + chunk)
-            x, y, m = px[sl, None], py[sl, None], poly[sl]
-            ax, ay, bx, by = self.ax[m], self.ay[m], self.bx[m], self.by[m]
-            s = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
-            up = (ay <= y) & (by > y)
-            down = (ay > y) & (by <= y)
-            wn = (up & (s > 0)).sum(1) - (down & (s < 0)).sum(1)
-            on = ((s == 0) & (x >= np.minimum(ax, bx)) & (x <= np.maximum(ax, bx)) & (y >= np.minimum(ay, by))
-                  & (y <= np.maximum(ay, by))).any(1)
-            out[sl] = (wn != 0) & ~on
+        if px.shape[0] == 0:
+            return out
+        width = np.maximum(self.n_edges[poly], 1)
+        bucket = np.ceil(np.log2(width)).astype(np.int64)
+        for b in np.unique(bucket):
+            sel = np.nonzero(bucket == b)[0]
+            e = min(1 << int(b), self.ax.shape[1])
+            for lo in range(0, sel.shape[0], max(1, chunk // e)):
+                idx = sel[lo:lo + max(1, chunk // e)]
+                out[idx] = self._contains(px[idx], py[idx], poly[idx], e)
         return out
+
+    def _contains(self, px: np.ndarray, py: np.ndarray, poly: np.ndarray, e: int) -> np.ndarray:
+        x, y = px[:, None], py[:, None]
+        ax, ay, bx, by = self.ax[poly, :e], self.ay[poly, :e], self.bx[poly, :e], self.by[poly, :e]
+        s = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
+        up = (ay <= y) & (by > y)
+        down = (ay > y) & (by <= y)
+        wn = (up & (s > 0)).sum(1) - (down & (s < 0)).sum(1)
+        on = ((s == 0) & (x >= np.minimum(ax, bx)) & (x <= np.maximum(ax, bx)) & (y >= np.minimum(ay, by))
+              & (y <= np.maximum(ay, by))).any(1)
+        return (wn != 0) & ~on
 
 
 class PolygonGrid:
