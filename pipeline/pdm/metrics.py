@@ -222,11 +222,21 @@ class Polyline:
         r = np.arange(len(p))
         return self.s0[j] + f[r, j] * self.seg_len[j], np.sqrt(d2[r, j])
 
+    def _nearest_unique(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """:meth:`_nearest` over distinct points only (padded agent slots repeat one position many times)."""
+        flat = p.reshape(-1, 2)
+        if len(flat) > 256:
+            u, inv = np.unique(flat, axis=0, return_inverse=True)
+            if len(u) < 0.8 * len(flat):
+                s, d = self._nearest(u)
+                return s[inv.ravel()], d[inv.ravel()]
+        return self._nearest(flat)
+
     def project(self, p: np.ndarray) -> np.ndarray:
-        return self._nearest(p.reshape(-1, 2))[0].reshape(p.shape[:-1])
+        return self._nearest_unique(p)[0].reshape(p.shape[:-1])
 
     def distance(self, p: np.ndarray) -> np.ndarray:
-        return self._nearest(p.reshape(-1, 2))[1].reshape(p.shape[:-1])
+        return self._nearest_unique(p)[1].reshape(p.shape[:-1])
 
 
 def raw_progress(line: Polyline, center_xy: np.ndarray) -> np.ndarray:
