@@ -90,7 +90,8 @@ def run_build_bank(shard_dirs: list[str | Path], out_dir: str | Path, cfg: Build
     expert_p2 = p2[:n_experts]
     for k in cfg.vocab_sizes:
         if k > len(p2):
-            eprint(f"build-bank: skipping vocab_{k}: only {len(p2)} bank entries")
+            eprint(f"build-bank: skipping vocab_{k}: only {len(p2)} bank entries (augment with --mirrored, "
+                   "--lateral-offsets-m=..., --longitudinal-scales=..., or ask for a smaller K)")
             vocabs[str(k)] = {"skipped": f"only {len(p2)} bank entries"}
             continue
         vocab = build_vocabulary(p2, k, seed=cfg.seed, iters=cfg.kmeans_iters, device=cfg.device)
@@ -106,6 +107,9 @@ def run_build_bank(shard_dirs: list[str | Path], out_dir: str | Path, cfg: Build
                    extra={"vocabularies": vocabs,
                           "shard_manifests": {str(d): read_manifest(d).get("counts", {}) for d in dirs}})
     eprint(f"build-bank: {len(p2)} entries ({n_experts} experts), vocabularies {counts['vocabularies']} -> {out_dir}")
+    if not counts["vocabularies"]:
+        raise ValueError(f"none of the requested vocabularies {list(cfg.vocab_sizes)} could be built from "
+                         f"{len(p2)} bank entries; the bank itself was written to {out_dir}")
     return json.loads((out_dir / "manifest.json").read_text())
 
 
