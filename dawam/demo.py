@@ -36,7 +36,7 @@ SCALES: dict[str, DemoScale] = {
     "ci": DemoScale(logs=4, duration_s=10.0, val_logs=1, test_logs=1, vocab=48, train_steps=12, batch_size=4,
                     max_negatives=4, image_wh=(256, 128), eval_scenes=None),
     # tiny: the test split is the last 8 logs, one of each synthetic scenario type; val the 4 before
-    "tiny": DemoScale(logs=32, duration_s=20.0, val_logs=4, test_logs=8, vocab=256, train_steps=1200,
+    "tiny": DemoScale(logs=32, duration_s=20.0, val_logs=4, test_logs=8, vocab=256, train_steps=600,
                       batch_size=16, max_negatives=8, image_wh=(512, 256), eval_scenes=None),
     "small": DemoScale(logs=160, duration_s=20.0, val_logs=16, test_logs=16, vocab=1024, train_steps=4000,
                        batch_size=32, max_negatives=16, image_wh=(512, 256), eval_scenes=None),

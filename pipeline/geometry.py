@@ -13,12 +13,6 @@ def wrap_angle(yaw_rad: np.ndarray) -> np.ndarray:
     return (np.asarray(yaw_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
-def rotation_2d(yaw_rad: np.ndarray) -> np.ndarray:
-    """(..., 2, 2) rotation matrices."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-    return np.stack([np.stack([c, -s], -1), np.stack([s, c], -1)], -2)
-
-
 def to_local_xy(xy: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
     """Express world points ``(..., 2)`` in the frame whose pose in the world is ``origin_xyyaw`` (3,)."""
     c, s = np.cos(origin_xyyaw[2]), np.sin(origin_xyyaw[2])
@@ -26,25 +20,11 @@ def to_local_xy(xy: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
     return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], -1)
 
 
-def to_world_xy(xy_local: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
-    """Inverse of :func:`to_local_xy`."""
-    c, s = np.cos(origin_xyyaw[2]), np.sin(origin_xyyaw[2])
-    x, y = xy_local[..., 0], xy_local[..., 1]
-    return np.stack([c * x - s * y + origin_xyyaw[0], s * x + c * y + origin_xyyaw[1]], -1)
-
-
 def to_local_poses(poses: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
     """World poses ``(..., 3)`` → poses in the local frame of ``origin_xyyaw``."""
     out = np.empty_like(np.asarray(poses, np.float64))
     out[..., :2] = to_local_xy(poses[..., :2], origin_xyyaw)
     out[..., 2] = wrap_angle(poses[..., 2] - origin_xyyaw[2])
-    return out
-
-
-def to_world_poses(poses_local: np.ndarray, origin_xyyaw: np.ndarray) -> np.ndarray:
-    out = np.empty_like(np.asarray(poses_local, np.float64))
-    out[..., :2] = to_world_xy(poses_local[..., :2], origin_xyyaw)
-    out[..., 2] = wrap_angle(poses_local[..., 2] + origin_xyyaw[2])
     return out
 
 
