@@ -6,6 +6,7 @@ is reported as a failure for that unit only; the others proceed.
 
 from __future__ import annotations
 
+import os
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -69,7 +70,10 @@ def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, bac
         except ImportError:
             raise RuntimeError("--backend ray needs the 'ray' extra: pip install 'dawam[ray]'") from None
         if not ray.is_initialized():
-            ray.init(num_cpus=max(1, workers) if workers else None, include_dashboard=False, log_to_driver=False)
+            if os.environ.get("RAY_ADDRESS"):  # an existing cluster: it decides the resources
+                ray.init(log_to_driver=False)
+            else:  # a local instance with `workers` CPUs
+                ray.init(num_cpus=max(1, workers) if workers else None, include_dashboard=False, log_to_driver=False)
         remote = ray.remote(_run_one)
         refs = [remote.remote(fn, i, item) for i, item in enumerate(items)]
         pending = list(refs)
