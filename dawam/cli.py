@@ -7,6 +7,7 @@ overrides (dotted keys, e.g. ``--set optim.lr=1e-3 --set model.future=none``). U
 from __future__ import annotations
 
 import argparse
+import os
 import json
 import sys
 import time
@@ -185,7 +186,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:
-        print(f"dawam {args.command}: error: {e}", file=sys.stderr)
+        if os.environ.get("DAWAM_DEBUG"):
+            raise
+        print(f"dawam {args.command}: error: {e} (set DAWAM_DEBUG=1 for the traceback)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"dawam {args.command}: interrupted (rerun to resume)", file=sys.stderr)

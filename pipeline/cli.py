@@ -7,6 +7,7 @@ one library function. Run ``dawam-pipeline STAGE --help`` for every flag.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,12 @@ from pipeline.config import ConfigError, HelpFormatter, add_config_args, load_co
 def _config_arg(p: argparse.ArgumentParser, table: str) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help=f"TOML config file (keys at top level or in a [{table}] table); flags override it")
+
+
+def _config_flags(p: argparse.ArgumentParser, table: str, cls: type) -> None:
+    """``--config FILE.toml`` plus one flag per field of the stage's config dataclass."""
+    _config_arg(p, table)
+    add_config_args(p, cls)
 
 
 def _load(cls: type, args: argparse.Namespace, table: str, extra: dict[str, Any] | None = None) -> Any:
@@ -123,13 +130,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logs", type=int, default=8, help="number of logs")
     p.add_argument("--seed", type=int, default=0, help="seed: same seed, identical bytes")
     p.add_argument("--workers", type=int, default=0, help="worker processes (0 = inline)")
-    _config_arg(p, "synth")
-    try:
-        from pipeline.synth import SynthConfig
+    from pipeline.synth import SynthConfig
 
-        add_config_args(p, SynthConfig)
-    except ImportError:
-        pass
+    _config_flags(p, "synth", SynthConfig)
     p.set_defaults(func=_cmd_synth)
 
     # import-av2
@@ -164,13 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("build-bank", "Collect expert futures into a trajectory bank and cluster k-means vocabularies.")
     p.add_argument("shards", nargs="+", type=Path, help="shard directories")
     p.add_argument("--out", type=Path, required=True, help="bank directory")
-    _config_arg(p, "build_bank")
-    try:
-        from pipeline.bank_stage import BuildBankConfig
+    from pipeline.bank_stage import BuildBankConfig
 
-        add_config_args(p, BuildBankConfig)
-    except ImportError:
-        pass
+    _config_flags(p, "build_bank", BuildBankConfig)
     p.set_defaults(func=_cmd_build_bank)
 
     # label
@@ -178,13 +177,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("shards", type=Path, help="shard directory")
     p.add_argument("--vocab", type=Path, required=True, help="K×8×3 .npy trajectories (e.g. BANK/vocab_4096.npy)")
     p.add_argument("--out", type=Path, required=True, help="label directory")
-    _config_arg(p, "label")
-    try:
-        from pipeline.label_stage import LabelStageConfig
+    from pipeline.label_stage import LabelStageConfig
 
-        add_config_args(p, LabelStageConfig)
-    except ImportError:
-        pass
+    _config_flags(p, "label", LabelStageConfig)
     p.set_defaults(func=_cmd_label)
 
     # score-scene
@@ -200,13 +195,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("shards", type=Path, help="shard directory")
     p.add_argument("--bank", type=Path, required=True, help="bank directory (from build-bank)")
     p.add_argument("--out", type=Path, required=True, help="negatives directory")
-    _config_arg(p, "mine")
-    try:
-        from pipeline.mine import MineConfig
+    from pipeline.mine import MineConfig
 
-        add_config_args(p, MineConfig)
-    except ImportError:
-        pass
+    _config_flags(p, "mine", MineConfig)
     p.set_defaults(func=_cmd_mine)
 
     # inspect
@@ -214,13 +205,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("neg_dir", type=Path, help="negatives directory (from mine)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--scene", default=None, help="one scene id (default: a gallery over all scenes)")
-    _config_arg(p, "inspect")
-    try:
-        from pipeline.inspection import InspectConfig
+    from pipeline.inspection import InspectConfig
 
-        add_config_args(p, InspectConfig)
-    except ImportError:
-        pass
+    _config_flags(p, "inspect", InspectConfig)
     p.set_defaults(func=_cmd_inspect)
     return ap
 
@@ -231,7 +218,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except (ConfigError, FileNotFoundError, ValueError) as e:
-        print(f"dawam-pipeline {args.command}: error: {e}", file=sys.stderr)
+        if os.environ.get("DAWAM_DEBUG"):
+            raise
+        print(f"dawam-pipeline {args.command}: error: {e} (set DAWAM_DEBUG=1 for the traceback)", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"dawam-pipeline {args.command}: interrupted (rerun the same command to resume)", file=sys.stderr)
