@@ -44,10 +44,9 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_import_av2(args: argparse.Namespace) -> int:
-    from pipeline.av2_stage import run_import_av2
+    from pipeline.av2_stage import ImportAv2Config, run_import_av2
 
-    summary = run_import_av2(args.log_dirs, args.out, render_camera=not args.no_camera, workers=args.workers,
-                             force=args.force)
+    summary = run_import_av2(args.log_dirs, args.out, _load(ImportAv2Config, args, "import_av2"))
     return 0 if summary["counts"]["logs_written"] else 1
 
 
@@ -139,9 +138,9 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("import-av2", "Convert Argoverse 2 sensor logs into layout-v1 MCAP logs (needs the 'av2' extra).")
     p.add_argument("log_dirs", nargs="+", type=Path, help="AV2 log directories (or a folder of them)")
     p.add_argument("--out", type=Path, required=True, help="output directory for the .mcap logs")
-    p.add_argument("--no-camera", action="store_true", help="do not render a front camera when a log has none")
-    p.add_argument("--workers", type=int, default=0, help="worker processes (0 = inline)")
-    p.add_argument("--force", action="store_true", help="rewrite logs that already exist")
+    from pipeline.av2_stage import ImportAv2Config
+
+    _config_flags(p, "import_av2", ImportAv2Config)
     p.set_defaults(func=_cmd_import_av2)
 
     # convert

@@ -97,3 +97,19 @@ def test_convert_bad_log_resume_and_determinism(small_logs, tmp_path, capsys):
         assert (out2 / p.relative_to(out)).read_bytes() == b
     assert pipe_main(["info", str(out)]) == 0
     assert "rejected inputs (1)" in capsys.readouterr().out
+
+
+def test_import_av2_cli_then_convert(tmp_path):
+    pytest.importorskip("pyarrow", reason="the av2 extra (pyarrow) is needed to read Argoverse 2 logs")
+    from tests.conftest import shared_data
+
+    root = shared_data("av2")
+    out = tmp_path / "av2_logs"
+    assert pipe_main(["import-av2", str(root), "--out", str(out)]) == 0
+    man = json.loads((out / "manifest.json").read_text())
+    assert man["counts"]["logs_written"] == 2 and man["config"]["render_camera"] is True
+    assert any(k.endswith("annotations.feather") for k in man["inputs"])
+    assert pipe_main(["import-av2", str(root), "--out", str(out)]) == 0  # resumes: nothing rewritten
+    assert pipe_main(["convert", str(out), "--out", str(tmp_path / "shards")]) == 0
+    conv = json.loads((tmp_path / "shards" / "manifest.json").read_text())
+    assert conv["counts"]["logs_converted"] == 2 and conv["counts"]["scenes"] >= 36
