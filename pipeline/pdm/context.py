@@ -211,10 +211,10 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
         ref_xyh = resample_poses(poses, times, SIM_TIMES_S)
         ref_states = simulate(ref_xyh, init, ego)
         src = "given"
+        ev = evaluate_states(ctx, ref_states)
     else:
-        ref_states = _reference.plan_reference(ctx)
+        ref_states, ev = _reference.plan_reference(ctx)
         src = "pdm_closed_style"
-    ev = evaluate_states(ctx, ref_states)
     masked = float(ev["progress_raw_m"][0] * ev["multiplier"][0])
     info = ReferenceInfo(states=ref_states, source=src, raw_progress_m=float(ev["progress_raw_m"][0]),
                          masked_progress_m=masked, labels={k: float(v[0]) for k, v in ev.items()

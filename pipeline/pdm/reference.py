@@ -113,8 +113,9 @@ def proposal_poses(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE) -> n
     return poses
 
 
-def plan_reference(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE) -> np.ndarray:
-    """Simulated states (1, 41, 11) of the best-scoring proposal."""
+def plan_reference(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE) -> tuple[np.ndarray, dict]:
+    """Simulated states (1, 41, 11) of the best-scoring proposal, and its per-candidate evaluation (each entry with
+    a leading axis of 1), so the caller need not evaluate the reference again (evaluations are per candidate)."""
     from pipeline.pdm.score import _aggregate, evaluate_states
 
     poses = proposal_poses(ctx, params)
@@ -123,4 +124,7 @@ def plan_reference(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE) -> n
     masked = ev["progress_raw_m"] * ev["multiplier"]
     pdms = _aggregate(ctx, ev, float(masked.max()))["pdms"]  # EP normalised within the proposal batch
     best = int(np.argmax(pdms))
-    return states[best:best + 1]
+    k = states.shape[0]
+    ev_best = {key: (v[best:best + 1] if isinstance(v, np.ndarray) and v.shape[:1] == (k,) else v)
+               for key, v in ev.items()}
+    return states[best:best + 1], ev_best
