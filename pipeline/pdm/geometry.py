@@ -189,37 +189,43 @@ class PolygonGrid:
             self.nx = int(np.ceil((polys.bbox[:, 2].max() + cell_m - self.x0) / cell_m)) + 1
             self.ny = int(np.ceil((polys.bbox[:, 3].max() + cell_m - self.y0) / cell_m)) + 1
         ncell = self.nx * self.ny
-        full_cells, part_cells = [], []
-        for i, ring in enumerate(rings):
-            part = self._partial_cells(ring)
-            full = self._interior_cells(i, ring)
-            full = np.setdiff1d(full, part, assume_unique=False)
-            full_cells.append(full)
-            part_cells.append(part)
+        # PARTIAL: (polygon, cell) keys touched by an edge, for all polygons at once; FULL: interior cell centres
+        # minus PARTIAL cells.
+        part_key = self._partial_keys(rings, ncell)
+        full_key = np.concatenate([i * ncell + self._interior_cells(i, ring) for i, ring in enumerate(rings)]) \
+            if rings else np.zeros(0, np.int64)
+        full_key = full_key[~np.isin(full_key, part_key)]
         # CSR tables cell -> polygon ids
-        self.full_ptr, self.full_ids = self._csr(full_cells, ncell)
-        self.part_ptr, self.part_ids = self._csr(part_cells, ncell)
+        self.full_ptr, self.full_ids = self._csr(full_key, ncell)
+        self.part_ptr, self.part_ids = self._csr(part_key, ncell)
 
     @staticmethod
-    def _csr(cells_per_poly: list[np.ndarray], ncell: int) -> tuple[np.ndarray, np.ndarray]:
-        if not cells_per_poly:
-            return np.zeros(ncell + 1, np.int64), np.zeros(0, np.int64)
-        cell = np.concatenate(cells_per_poly).astype(np.int64)
-        pid = np.concatenate([np.full(len(c), i, np.int64) for i, c in enumerate(cells_per_poly)])
+    def _csr(key: np.ndarray, ncell: int) -> tuple[np.ndarray, np.ndarray]:
+        """(polygon * ncell + cell) keys -> CSR (ptr (ncell + 1,), polygon ids sorted by cell then polygon)."""
+        pid, cell = np.divmod(key.astype(np.int64), ncell)
         order = np.lexsort((pid, cell))
         cell, pid = cell[order], pid[order]
         ptr = np.zeros(ncell + 1, np.int64)
         np.add.at(ptr, cell + 1, 1)
         return np.cumsum(ptr), pid
 
-    def _partial_cells(self, ring: np.ndarray) -> np.ndarray:
-        """Cells whose closed square any edge touches (exact segment-vs-square SAT, widened by 1e-9 m).
+    def _partial_keys(self, rings: list[np.ndarray], ncell: int) -> np.ndarray:
+        """Unique (polygon * ncell + cell) keys of the cells whose closed square any edge of the polygon touches."""
+        if not rings:
+            return np.zeros(0, np.int64)
+        a = np.concatenate([np.asarray(r, np.float64) for r in rings])
+        b = np.concatenate([np.roll(np.asarray(r, np.float64), -1, axis=0) for r in rings])
+        pid = np.repeat(np.arange(len(rings)), [len(r) for r in rings])
+        e, cells = self._touched_cells(a, b)
+        return np.unique(pid[e] * ncell + cells)
+
+    def _touched_cells(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(edge index, cell) pairs whose closed square the segment a-b touches (exact segment-vs-square SAT,
+        widened by 1e-9 m).
 
         All edges at once: each edge's bounding-box cell range is expanded into (edge, cell) pairs, and the one
         remaining separating axis (the edge normal) is tested for every pair in one vectorised pass.
         """
-        a = np.asarray(ring, np.float64)
-        b = np.roll(a, -1, axis=0)
         h, eps = self.cell_m, 1e-9
         lo = np.floor((np.minimum(a, b) - [self.x0, self.y0] - eps) / h).astype(np.int64)
         hi = np.floor((np.maximum(a, b) - [self.x0, self.y0] + eps) / h).astype(np.int64)
@@ -230,7 +236,7 @@ class PolygonGrid:
         cnt = wx * wy
         total = int(cnt.sum())
         if total == 0:
-            return np.zeros(0, np.int64)
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
         e = np.repeat(np.arange(len(a)), cnt)
         j = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # index within the edge's cell block
         ix = lo[e, 0] + j % wx[e]
@@ -248,7 +254,7 @@ class PolygonGrid:
         pmax = np.maximum(np.maximum(p00, p10), np.maximum(p01, p11))
         tol = eps * (np.abs(nrm).sum(1) + 1.0)
         touch = (pmin <= tol) & (pmax >= -tol)
-        return np.unique(iy[touch] * self.nx + ix[touch])
+        return e[touch], iy[touch] * self.nx + ix[touch]
 
     def _interior_cells(self, i: int, ring: np.ndarray) -> np.ndarray:
         """Cells (within the polygon's bbox) whose centre has a non-zero winding number for polygon ``i``.
