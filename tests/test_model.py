@@ -341,7 +341,7 @@ def test_hard_negative_never_matched_even_when_identical_to_expert():
                         only_neg.is_negative).tolist() == [-1, -1]
     model = DAWAM(cfg, vocab)
     out, losses = training_step(model, inp, only_neg, LossConfig())
-    assert float(losses["pred"]) == 0.0 and float(losses["matched_frac"]) == 0.0
+    assert float(losses["pred"].detach()) == 0.0 and float(losses["matched_frac"]) == 0.0
 
 
 # ------------------------------------------------------------------------------------------ leak / inference
