@@ -123,7 +123,10 @@ def write_report(out: str | Path) -> Path:
     table = _read_json(out / "eval" / "table.json")
     if table:
         cols = ["NC", "DAC", "EP", "TTC", "C", "PDMS"]
-        trs = [[m] + [f"{v[c]:.1f}" for c in cols] for m, v in table["table"].items()]
+        from dawam.evaluate import METHODS
+
+        order = [m for m in METHODS if m in table["table"]] + [m for m in table["table"] if m not in METHODS]
+        trs = [[m] + [f"{table['table'][m][c]:.1f}" for c in cols] for m in order]
         sections.append(f"<h2>Evaluation on the test split ({table['num_scenes']} scenes)</h2>"
                         + _table_html(trs, ["method"] + cols)
                         + "<p>Non-reactive PDM scoring of each method's trajectory (×100, mean over scenes); "
