@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import json
 
+import sys
+
 import numpy as np
 import pytest
 import torch
@@ -474,5 +476,6 @@ def test_bank_imports_only_numpy_and_torch():
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
             for name in names:
                 top = name.split(".")[0]
-                assert top not in ("pipeline", "dawam", "scipy", "shapely"), f"{path.name} imports {name}"
+                allowed = {"numpy", "torch", "bank", "__future__"} | set(sys.stdlib_module_names)
+                assert top in allowed, f"{path.name} imports {name}: bank/ may import only numpy and torch"
     assert retrieval.DISTANCES == ("ade", "fde", "max")
