@@ -34,28 +34,27 @@ def rotate_vectors(v: np.ndarray, yaw_rad: float | np.ndarray) -> np.ndarray:
     return np.stack([c * v[..., 0] - s * v[..., 1], s * v[..., 0] + c * v[..., 1]], -1)
 
 
-def points_in_polygon(points_xy: np.ndarray, ring_xy: np.ndarray) -> np.ndarray:
-    """Strict-interior even-odd test of points ``(P, 2)`` against one open ring ``(n, 2)`` → (P,) bool.
+def points_in_polygon(points_xy: np.ndarray, ring_xy: np.ndarray, chunk: int = 1 << 14) -> np.ndarray:
+    """Strict-interior test of points ``(P, 2)`` against one open ring ``(n, 2)`` → (P,) bool.
 
-    Points on an edge count as outside (NAVSIM/shapely ``contains`` semantics for the routing use here).
+    Non-zero winding number from the exact orientation ``cross(b - a, p - a)`` of every edge; a zero orientation with
+    the point inside the edge's bounding box means "on the boundary" and gives False (NAVSIM's shapely ``contains``:
+    exact, no tolerance).
     """
-    p = np.asarray(points_xy, np.float64)
+    p = np.asarray(points_xy, np.float64).reshape(-1, 2)
     a = np.asarray(ring_xy, np.float64)
     b = np.roll(a, -1, axis=0)
-    px, py = p[:, None, 0], p[:, None, 1]
     ax, ay, bx, by = a[None, :, 0], a[None, :, 1], b[None, :, 0], b[None, :, 1]
-    cond = (ay > py) != (by > py)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        x_cross = ax + (py - ay) * (bx - ax) / (by - ay)
-    inside = np.logical_xor.reduce(cond & (px < x_cross), axis=1)
-    # on-edge detection: collinear and within the segment's bounding box
-    cross = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
-    seg_len = np.hypot(bx - ax, by - ay)
-    on_line = np.abs(cross) <= 1e-9 * np.maximum(seg_len, 1.0)
-    within = (np.minimum(ax, bx) - 1e-12 <= px) & (px <= np.maximum(ax, bx) + 1e-12) & \
-             (np.minimum(ay, by) - 1e-12 <= py) & (py <= np.maximum(ay, by) + 1e-12)
-    on_edge = np.any(on_line & within, axis=1)
-    return inside & ~on_edge
+    out = np.zeros(len(p), bool)
+    step = max(1, chunk // max(1, len(a)))
+    for lo in range(0, len(p), step):
+        x, y = p[lo:lo + step, 0:1], p[lo:lo + step, 1:2]
+        s = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
+        wn = ((ay <= y) & (by > y) & (s > 0)).sum(1) - ((ay > y) & (by <= y) & (s < 0)).sum(1)
+        on = ((s == 0) & (x >= np.minimum(ax, bx)) & (x <= np.maximum(ax, bx)) & (y >= np.minimum(ay, by))
+              & (y <= np.maximum(ay, by))).any(1)
+        out[lo:lo + step] = (wn != 0) & ~on
+    return out
 
 
 def polyline_arclength(xy: np.ndarray) -> np.ndarray:

@@ -3,9 +3,10 @@
 import numpy as np
 import pytest
 
+from pipeline.geometry import points_in_polygon
 from pipeline.pdm import LabelCol, build_context, score
 from pipeline.pdm.collision import FclNarrowphase, boxes_intersect
-from pipeline.pdm.geometry import PolygonGrid, PolygonSet, box_corners, points_in_ring_strict
+from pipeline.pdm.geometry import PolygonGrid, PolygonSet, box_corners
 from pipeline.types import EgoSpec, PlainScene
 
 # Exactly representable ego dimensions, for boundary-exact cases.
@@ -171,7 +172,7 @@ def test_strict_interior_point_in_polygon():
     px = np.array([1.0, 0.0, 2.0, 1.0, 1.0, 0.5, 2.0 + 1e-12])
     py = np.array([0.5, 0.5, 1.0, 0.0, 1.0, 1e-12, 0.5])
     want = np.array([True, False, False, False, False, True, False])
-    np.testing.assert_array_equal(points_in_ring_strict(px, py, ring), want)
+    np.testing.assert_array_equal(points_in_polygon(np.stack([px, py], -1), ring), want)
     grid = PolygonGrid(PolygonSet.from_rings([ring]), [ring], cell_m=0.5)
     np.testing.assert_array_equal(grid.in_any(px, py, np.array([True])), want)
 
@@ -188,8 +189,7 @@ def test_grid_matches_brute_force_on_nonconvex_polygons():
     for m, ring in enumerate(rings):
         sub = np.zeros(len(rings), bool)
         sub[m] = True
-        np.testing.assert_array_equal(grid.in_any(p[:, 0], p[:, 1], sub), points_in_ring_strict(p[:, 0], p[:, 1],
-                                                                                                  ring))
+        np.testing.assert_array_equal(grid.in_any(p[:, 0], p[:, 1], sub), points_in_polygon(p, ring))
 
 
 @pytest.mark.parametrize("gap,expected", [(3.0, 0.5), (7.0, 0.0), (1.0, 1.0)])

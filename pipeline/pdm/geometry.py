@@ -14,6 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.geometry import points_in_polygon
+
 # Corner order of every box array in this package (NAVSIM ``BBCoordsIndex``).
 FL, RL, RR, FR = 0, 1, 2, 3
 _CORNER_SIGNS = np.array([[1.0, 1.0], [-1.0, 1.0], [-1.0, -1.0], [1.0, -1.0]])  # (lon, lat) signs for FL, RL, RR, FR
@@ -37,11 +39,6 @@ def rear_axle_to_center(rear_xy: np.ndarray, yaw_rad: np.ndarray, rear_axle_to_c
     """Box centre (..., 2) from rear-axle positions (..., 2) and headings (...)."""
     off = np.stack([rear_axle_to_center_m * np.cos(yaw_rad), rear_axle_to_center_m * np.sin(yaw_rad)], axis=-1)
     return rear_xy + off
-
-
-def wrap_angle(a: np.ndarray) -> np.ndarray:
-    """Wrap to [-pi, pi) like nuPlan's ``principal_value``."""
-    return (a + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def relative_angle_rad(ego_xy: np.ndarray, ego_yaw: np.ndarray, agent_xy: np.ndarray) -> np.ndarray:
@@ -75,27 +72,6 @@ def segment_intersects_box(p0: np.ndarray, p1: np.ndarray, box_xy: np.ndarray) -
 
 
 # ------------------------------------------------------------------------------------------------ point in polygon
-
-
-def points_in_ring_strict(px: np.ndarray, py: np.ndarray, ring_xy: np.ndarray) -> np.ndarray:
-    """Strict-interior test of points (any shape) against one open ring (n, 2); returns bool like ``px``.
-
-    Winding number from the orientation ``cross(b - a, p - a)`` of every edge; a zero orientation with the point inside
-    the edge's bounding box means "on the boundary" and forces False.
-    """
-    a = ring_xy
-    b = np.roll(ring_xy, -1, axis=0)
-    px = np.asarray(px, np.float64)
-    py = np.asarray(py, np.float64)
-    wn = np.zeros(px.shape, np.int32)
-    on = np.zeros(px.shape, bool)
-    for (ax, ay), (bx, by) in zip(a, b):
-        s = (bx - ax) * (py - ay) - (by - ay) * (px - ax)
-        up = (ay <= py) & (by > py)
-        down = (ay > py) & (by <= py)
-        wn += (up & (s > 0)).astype(np.int32) - (down & (s < 0)).astype(np.int32)
-        on |= (s == 0) & (px >= min(ax, bx)) & (px <= max(ax, bx)) & (py >= min(ay, by)) & (py <= max(ay, by))
-    return (wn != 0) & ~on
 
 
 @dataclass(frozen=True)
@@ -365,7 +341,7 @@ def polygon_intersects_aabb(ring: np.ndarray, xmin: float, ymin: float, xmax: fl
         return True
     sq = np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]])
     # A rectangle corner inside (or on) the polygon: strict test plus edge checks below cover the boundary case.
-    if points_in_ring_strict(sq[:, 0], sq[:, 1], ring).any():
+    if points_in_polygon(sq, ring).any():
         return True
     a = ring
     b = np.roll(ring, -1, axis=0)

@@ -13,7 +13,6 @@ from pipeline.synth.traffic import DS_M, Kind, Path, Traffic, lane_path, path_fr
 from pipeline.types import DrivingCommand
 
 
-
 @dataclass
 class ExpertPlan:
     """What the ego intends: its current road lane, an optional planned lane change and the junction movement."""

@@ -12,13 +12,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.config import field_help
+from pipeline.geometry import polyline_arclength
 from pipeline.synth.expert import Expert, ExpertPlan, initial_path
 from pipeline.synth.maps import (
     SynthMap,
     build_curve_map,
     build_intersection_map,
     build_straight_map,
-    cumulative_s,
     to_map_data,
     transform_xy,
 )
@@ -102,7 +102,7 @@ def _vehicle_dims(rng: np.random.Generator) -> tuple[float, float, float]:
 
 def _lane_xy_at(sm: SynthMap, lane_id: str, s_m: float) -> np.ndarray:
     c = sm.lanes[lane_id].center
-    s = cumulative_s(c)
+    s = polyline_arclength(c)
     return np.array([np.interp(s_m, s, c[:, 0]), np.interp(s_m, s, c[:, 1])])
 
 
@@ -111,7 +111,7 @@ def _spawn_vehicles(rng: np.random.Generator, sm: SynthMap, cfg: SynthConfig, oc
     for lid, lp in sm.lanes.items():
         if lp.is_intersection:
             continue
-        length = float(cumulative_s(lp.center)[-1])
+        length = float(polyline_arclength(lp.center)[-1])
         s = float(rng.uniform(2.0, cfg.vehicle_spacing_m))
         while s < length - 10.0:
             dims = _vehicle_dims(rng)
@@ -133,7 +133,7 @@ def _spawn_cyclists(rng: np.random.Generator, sm: SynthMap, cfg: SynthConfig, oc
     for lid, lp in sm.lanes.items():
         if lp.is_intersection or lp.right_neighbor or rng.random() >= cfg.cyclist_prob:
             continue
-        length = float(cumulative_s(lp.center)[-1])
+        length = float(polyline_arclength(lp.center)[-1])
         for _ in range(4):  # a few tries for a free, nearby spot
             s = float(rng.uniform(5.0, length - 30.0))
             if np.linalg.norm(_lane_xy_at(sm, lid, s) - ego_xy) < 0.6 * cfg.spawn_radius_m and occ.free(
@@ -149,7 +149,7 @@ def _spawn_cyclists(rng: np.random.Generator, sm: SynthMap, cfg: SynthConfig, oc
 
 
 def _strip_pose(center: np.ndarray, s_m: float) -> tuple[np.ndarray, float]:
-    s = cumulative_s(center)
+    s = polyline_arclength(center)
     xy = np.array([np.interp(s_m, s, center[:, 0]), np.interp(s_m, s, center[:, 1])])
     k = int(np.clip(np.searchsorted(s, s_m) - 1, 0, len(center) - 2))
     d = center[k + 1] - center[k]
@@ -159,7 +159,7 @@ def _strip_pose(center: np.ndarray, s_m: float) -> tuple[np.ndarray, float]:
 def _spawn_parked_and_cones(rng: np.random.Generator, sm: SynthMap, cfg: SynthConfig, ego_xy: np.ndarray,
                             out: list[Entity]) -> None:
     for k, strip in enumerate(sm.parking):
-        length = float(cumulative_s(strip.center)[-1])
+        length = float(polyline_arclength(strip.center)[-1])
         occ = _Occupancy()
         for a, b in strip.barred_s:
             occ.take("p", a, b)
@@ -252,7 +252,7 @@ def _setup(rng: np.random.Generator, scenario: str, cfg: SynthConfig) -> tuple[S
     lane = ok[int(rng.integers(len(ok)))]
     v_des = min(v_des, 12.0)
     plan = ExpertPlan(lane_id=lane, movement=movement, command_lookahead_m=cfg.command_lookahead_m)
-    length = float(cumulative_s(sm.lanes[lane].center)[-1])
+    length = float(polyline_arclength(sm.lanes[lane].center)[-1])
     dist = float(np.clip(v_des * rng.uniform(0.2, 0.5) * dur + 15.0, 25.0, length - 20.0))
     if len(incoming) > 1 and rng.random() < 0.35 and dist > 70.0:  # start one lane off: change lanes, then turn
         i = incoming.index(lane)

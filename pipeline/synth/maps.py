@@ -15,19 +15,13 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from pipeline.geometry import polyline_arclength, polyline_headings
 from pipeline.types import Lane, MapData, MapPolygon
 
 BEZIER_CIRCLE_K = 0.5523  # cubic Bezier handle length (fraction of the corner distance) that best fits a quarter circle
 
 
 # ----------------------------------------------------------------------------------------------------- polylines
-
-
-def polyline_yaw_rad(xy: np.ndarray) -> np.ndarray:
-    """(N, 2) polyline -> (N,) heading of each vertex (forward difference; last copies the previous)."""
-    d = np.diff(xy, axis=0)
-    yaw = np.arctan2(d[:, 1], d[:, 0])
-    return np.concatenate([yaw, yaw[-1:]]) if len(yaw) else np.zeros(len(xy))
 
 
 def polyline_normals(xy: np.ndarray) -> np.ndarray:
@@ -44,14 +38,10 @@ def offset_polyline(xy: np.ndarray, offset_m: float) -> np.ndarray:
     return xy + offset_m * polyline_normals(xy)
 
 
-def cumulative_s(xy: np.ndarray) -> np.ndarray:
-    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
-
-
 def resample_polyline(xy: np.ndarray, ds_m: float, tags: np.ndarray | None = None
                       ) -> tuple[np.ndarray, np.ndarray | None]:
     """Resample (N, 2) at uniform arclength ``ds_m``; ``tags`` (N,) per vertex follow the segment they start."""
-    s = cumulative_s(xy)
+    s = polyline_arclength(xy)
     keep = np.concatenate([[True], np.diff(s) > 1e-9])
     xy, s = xy[keep], s[keep]
     tags = tags[keep] if tags is not None else None
@@ -173,7 +163,7 @@ def _strip_polygons(left_edge: np.ndarray, right_edge: np.ndarray, chunk: int, p
 
 
 def _split_indices(ref: np.ndarray, segment_m: float) -> tuple[int, ...]:
-    s = cumulative_s(ref)
+    s = polyline_arclength(ref)
     idx = []
     next_s = segment_m
     for i in range(1, len(s) - 1):
@@ -319,8 +309,8 @@ def build_intersection_map(rng: np.random.Generator, *, arm_length_m: float = 26
                 dst = sm.lanes[f"a{b}_f{i}"]
                 cid = f"j_a{a}b{j}_a{b}f{i}"
                 p0, p1 = src.center[-1], dst.center[0]
-                yaw0 = float(polyline_yaw_rad(src.center)[-1])
-                yaw1 = float(polyline_yaw_rad(dst.center[:2])[0])
+                yaw0 = float(polyline_headings(src.center)[-1])
+                yaw1 = float(polyline_headings(dst.center[:2])[0])
                 centre = bezier_connector(p0, yaw0, p1, yaw1, n=24 if mv == "straight" else 32)
                 sm.lanes[cid] = LanePath(
                     lane_id=cid, center=centre, left=offset_polyline(centre, lane_w / 2),
