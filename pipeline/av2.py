@@ -703,6 +703,7 @@ def import_av2_log(
         map=_read_map(map_path),
         command_time_ns=pose_time_ns.copy(),
         command=command,
+        command_source="derived",
         ego=AV2_EGO,
         map_name=_map_name(map_path),
         base_link_origin="rear_axle",

@@ -74,7 +74,7 @@ def _import_one(unit: _Unit) -> dict[str, Any]:
                        turn_deg=cfg.command_turn_deg)
     log = import_av2_log(unit.log_dir, render_camera=cfg.render_camera, command_rule=rule,
                          jpeg_quality=cfg.jpeg_quality)
-    write_log(log, out, command_source="derived")
+    write_log(log, out)
     return {"file": out.name, "inputs": hashes, "resumed": False, "poses": int(len(log.pose_time_ns)),
             "agents_rows": int(len(log.agents.track_id)), "images": len(log.image_jpeg)}
 

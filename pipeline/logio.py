@@ -99,6 +99,7 @@ TOPIC_CROSSWALKS: Final[str] = "/map/crosswalks"
 TOPIC_IMAGE: Final[str] = "/cam_front/image_rect_compressed"
 TOPIC_CAMERA_INFO: Final[str] = "/cam_front/camera_info"
 TOPIC_COMMAND: Final[str] = "/planning/driving_command"
+COMMAND_SOURCES: Final[tuple[str, ...]] = ("route", "derived")
 METADATA_TOPIC: Final[str] = f"metadata {LOG_INFO_NAME}"  # how metadata problems are labelled
 
 # Accepted schema names per known topic (other topics are ignored).
@@ -442,6 +443,8 @@ def _check_log(log: LogSegment) -> list[str]:
             if xy.ndim != 2 or xy.shape[0] < 2 or xy.shape[1] != 2 or not np.all(np.isfinite(xy)):
                 bad.append(f"lane {ln.lane_id!r} {name} needs >= 2 finite (x, y) points, got {xy.shape}")
     increasing("command_time_ns", log.command_time_ns)
+    if log.command_source not in COMMAND_SOURCES:
+        bad.append(f"command_source {log.command_source!r} must be one of {list(COMMAND_SOURCES)}")
     if np.shape(log.command) != np.shape(log.command_time_ns):
         bad.append("command and command_time_ns lengths differ")
     elif np.any((np.asarray(log.command) < 0) | (np.asarray(log.command) > max(DrivingCommand))):
@@ -477,7 +480,7 @@ def _log_info(log: LogSegment) -> dict[str, str]:
     return dict(sorted(info.items()))
 
 
-def _encode_log(log: LogSegment, command_source: str) -> list[tuple[int, str, Any]]:
+def _encode_log(log: LogSegment) -> list[tuple[int, str, Any]]:
     """Every message of ``log`` as ``(log_time_ns, topic, message)`` in a deterministic order."""
     out: list[tuple[int, str, Any]] = []
     pose_t = np.asarray(log.pose_time_ns, np.int64)
@@ -584,7 +587,7 @@ def _encode_log(log: LogSegment, command_source: str) -> list[tuple[int, str, An
     for t, cmd in zip(np.asarray(log.command_time_ns, np.int64).tolist(), np.asarray(log.command).tolist()):
         sec, nsec = divmod(t, 1_000_000_000)
         out.append((t, TOPIC_COMMAND, {"timestamp": {"sec": sec, "nsec": nsec},
-                                       "command": DrivingCommand(cmd).name, "source": command_source}))
+                                       "command": DrivingCommand(cmd).name, "source": log.command_source}))
     return out
 
 
@@ -595,33 +598,30 @@ _WRITE_TOPICS: Final[tuple[str, ...]] = (
 )
 
 
-def write_log(log: LogSegment, path: str | Path, *, command_source: str = "route") -> None:
+def write_log(log: LogSegment, path: str | Path) -> None:
     """Write ``log`` to ``path`` in dawam log layout v1 (protobuf, zstd chunks).
 
     Atomic (temporary file, then rename) and deterministic: the same ``LogSegment`` gives byte-identical files.
 
-    Args:
-        command_source: the ``source`` field of every driving command: ``"route"`` or ``"derived"``.
+    The ``source`` field of every driving command is ``log.command_source``.
 
     Raises:
         ValueError: the log has inconsistent shapes or values that layout v1 forbids (all listed).
     """
-    _write_log(log, Path(path), command_source=command_source)
+    _write_log(log, Path(path))
 
 
-def _write_log(log: LogSegment, path: Path, *, command_source: str = "route", compression: str = "zstd",
+def _write_log(log: LogSegment, path: Path, *, compression: str = "zstd",
                message_encoding: str = "protobuf", check: bool = True,
                skip_topics: Iterable[str] = (), skip_metadata: bool = False) -> None:
     """:func:`write_log` with knobs for tests: ``check=False`` writes invalid logs, ``message_encoding="json"`` and
     ``compression="lz4"|"none"`` exercise the reader's other paths, ``skip_*`` drop parts of the layout."""
     if check:
         bad = _check_log(log)
-        if command_source not in ("route", "derived"):
-            bad.append(f"command_source {command_source!r} must be 'route' or 'derived'")
         if bad:
             raise ValueError(f"write_log {path} (log {log.log_id!r}): " + "; ".join(bad))
     skip = set(skip_topics)
-    records = [r for r in _encode_log(log, command_source) if r[1] not in skip]
+    records = [r for r in _encode_log(log) if r[1] not in skip]
     rank = {t: i for i, t in enumerate(_WRITE_TOPICS)}
     records.sort(key=lambda r: (r[0], rank[r[1]]))  # stable: keeps per-topic order of equal times
     comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
@@ -1053,6 +1053,11 @@ def _assemble(problems: _Problems, by_topic: dict[str, list[_Msg]], infos: list[
     cmd_time = np.array([m.log_time_ns for m in cmds], np.int64)
     _check_order(problems, TOPIC_COMMAND, cmd_time)
     cmd_val = np.full(len(cmds), DrivingCommand.UNKNOWN, np.int8)
+    sources = sorted({str(m.decoded.get("source", "route")) for m in cmds if isinstance(m.decoded, dict)})
+    command_source = sources[0] if len(sources) == 1 else "route"
+    if len(sources) > 1 or command_source not in COMMAND_SOURCES:
+        problems.add(TOPIC_COMMAND, cmds[0].log_time_ns, f"command source must be one of {list(COMMAND_SOURCES)} "
+                                                         f"and the same in every message, got {sources}")
     for i, m in enumerate(cmds):
         c = m.decoded.get("command") if isinstance(m.decoded, dict) else None
         if isinstance(c, str) and c in DrivingCommand.__members__:
@@ -1071,8 +1076,8 @@ def _assemble(problems: _Problems, by_topic: dict[str, list[_Msg]], infos: list[
         log_id=meta["log_id"], dataset=meta["dataset"], pose_time_ns=pose_time,
         ego_xyz_m=pose[:, 0:3].copy(), ego_yaw_rad=quat_xyzw_to_yaw(pose[:, 3:7]),
         agents=agents, map=MapData(drivable=drivable, lanes=lanes, crosswalks=crosswalks),
-        command_time_ns=cmd_time, command=cmd_val, camera=camera, image_time_ns=img_time, image_jpeg=jpegs,
-        ego=meta["ego"], map_name=meta["map_name"], base_link_origin=meta["base_link_origin"],
+        command_time_ns=cmd_time, command=cmd_val, command_source=command_source, camera=camera,
+        image_time_ns=img_time, image_jpeg=jpegs, ego=meta["ego"], map_name=meta["map_name"], base_link_origin=meta["base_link_origin"],
         time_epoch=meta["time_epoch"], license=meta["license"], source=meta["source"],
     )
 

@@ -240,6 +240,8 @@ class LogSegment:
         camera: front-camera calibration, or None for a log without camera.
         image_time_ns: (I,) int64; ``image_jpeg`` the encoded frames.
         command_time_ns: (C,) int64; ``command`` (C,) int8 :class:`DrivingCommand` values.
+        command_source: where the commands come from: ``"route"`` (a planned route) or ``"derived"`` (from the
+            ego's own driven path, e.g. Argoverse 2, which has no route).
     """
 
     log_id: str
@@ -254,6 +256,7 @@ class LogSegment:
     camera: CameraInfo | None = None
     image_time_ns: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     image_jpeg: tuple[bytes, ...] = ()
+    command_source: str = "route"
     ego: EgoSpec = PACIFICA
     map_name: str = ""
     base_link_origin: str = "rear_axle"

@@ -527,8 +527,9 @@ def test_real_log_mcap_round_trip(tmp_path):
 
     log = real_log(REAL_LOGS[1])
     path = tmp_path / "av2.mcap"
-    write_log(log, path, command_source="derived")
+    write_log(log, path)
     back = read_log(path)
+    assert log.command_source == back.command_source == "derived"
     assert back.log_id == log.log_id and back.dataset == "av2" and back.base_link_origin == "rear_axle"
     assert back.license == log.license
     np.testing.assert_array_equal(back.pose_time_ns, log.pose_time_ns)

@@ -108,7 +108,7 @@ def make_log(seconds: float = 3.0, n_extra_agents: int = 0, image_every: int = 5
 
 def assert_logs_equal(a: LogSegment, b: LogSegment) -> None:
     for name in ("log_id", "dataset", "map_name", "base_link_origin", "time_epoch", "license", "source", "ego",
-                 "image_jpeg"):
+                 "image_jpeg", "command_source"):
         assert getattr(a, name) == getattr(b, name), name
     for name in ("pose_time_ns", "ego_xyz_m", "command_time_ns", "command", "image_time_ns"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=name)
@@ -229,6 +229,14 @@ def test_writer_rejects_bad_log_atomically(tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="non-finite ego pose"):
         write_log(bad, path)
     assert not path.exists() and not list(tmp_path.iterdir())
+
+
+def test_command_source_round_trips_and_is_validated(tmp_path: Path) -> None:
+    log = make_log(seconds=1.0).replace(command_source="derived")
+    write_log(log, tmp_path / "d.mcap")
+    assert read_log(tmp_path / "d.mcap").command_source == "derived"
+    with pytest.raises(ValueError, match="command_source 'gps'"):
+        write_log(log.replace(command_source="gps"), tmp_path / "g.mcap")
 
 
 def test_read_speed_20s_200_frames_50_agents(tmp_path: Path) -> None:
