@@ -91,26 +91,29 @@ def _npz_bytes(arrays: dict[str, np.ndarray]) -> io.BytesIO:
     return buf
 
 
-def _load_npz(data: bytes, where: str) -> dict[str, np.ndarray]:
+_OBS_KEYS: Final[tuple[str, ...]] = ("obs.ego_history", "obs.ego_status", "obs.driving_command")
+
+
+def _load_npz(data: bytes, where: str, keys: Sequence[str] | None = None) -> dict[str, np.ndarray]:
+    """The npz member's arrays (only ``keys`` when given: members are decompressed on access)."""
     try:
         with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            return {k: z[k] for k in z.files}
+            return {k: z[k] for k in (z.files if keys is None else keys)}
     except Exception as e:  # noqa: BLE001 - report any corruption with its location
         raise ShardError(f"{where}: unreadable npz member ({type(e).__name__}: {e})") from None
 
 
-def _load_npz_keys(data: bytes, keys: Sequence[str], where: str) -> dict[str, np.ndarray]:
+def _load_meta(data: bytes, where: str) -> dict[str, Any]:
     try:
-        with np.load(io.BytesIO(data), allow_pickle=False) as z:
-            return {k: z[k] for k in keys}
-    except Exception as e:  # noqa: BLE001
-        raise ShardError(f"{where}: unreadable npz member ({type(e).__name__}: {e})") from None
+        meta = json.loads(data)
+    except json.JSONDecodeError as e:
+        raise ShardError(f"{where}: unreadable json member ({e})") from None
+    if meta.get("format_version") != SHARD_FORMAT_VERSION:
+        raise ShardError(f"{where}: shard format version {meta.get('format_version')} != {SHARD_FORMAT_VERSION}")
+    return meta
 
 
-def decode_observation(payloads: Sequence[bytes], where: str = "<scene>") -> Observation:
-    """Only the observation part (no future members are touched)."""
-    arr = _load_npz_keys(payloads[M_NPZ], ("obs.ego_history", "obs.ego_status", "obs.driving_command"), where)
-    meta = json.loads(payloads[M_JSON])
+def _observation(arr: dict[str, np.ndarray], meta: dict[str, Any], payloads: Sequence[bytes]) -> Observation:
     return Observation(
         scene_id=meta["scene_id"], log_id=meta["log_id"], t0_ns=int(meta["t0_ns"]),
         camera_jpegs=(payloads[M_CAM0], payloads[M_CAM1]),
@@ -119,26 +122,21 @@ def decode_observation(payloads: Sequence[bytes], where: str = "<scene>") -> Obs
     )
 
 
+def decode_observation(payloads: Sequence[bytes], where: str = "<scene>") -> Observation:
+    """Only the observation part: the npz, json and the two input frames (no future member is touched)."""
+    return _observation(_load_npz(payloads[M_NPZ], where, _OBS_KEYS), _load_meta(payloads[M_JSON], where), payloads)
+
+
 def decode_scene(payloads: Sequence[bytes], where: str = "<scene>") -> Scene:
     arr = _load_npz(payloads[M_NPZ], where)
-    try:
-        meta = json.loads(payloads[M_JSON])
-    except json.JSONDecodeError as e:
-        raise ShardError(f"{where}: unreadable json member ({e})") from None
-    if meta.get("format_version") != SHARD_FORMAT_VERSION:
-        raise ShardError(f"{where}: shard format version {meta.get('format_version')} != {SHARD_FORMAT_VERSION}")
+    meta = _load_meta(payloads[M_JSON], where)
     world = PlainScene.from_arrays({k[6:]: v for k, v in arr.items() if k.startswith("world.")}, source=where)
-    obs = Observation(
-        scene_id=meta["scene_id"], log_id=meta["log_id"], t0_ns=int(meta["t0_ns"]),
-        camera_jpegs=(payloads[M_CAM0], payloads[M_CAM1]),
-        ego_history=arr["obs.ego_history"], ego_status=arr["obs.ego_status"],
-        driving_command=int(arr["obs.driving_command"]),
-    )
     return Scene(
-        obs=obs, expert_future=arr["expert_future"], expert_future_10hz=arr["expert_future_10hz"],
-        future_jpeg=payloads[M_FUTURE], world=world, world_from_scene=arr["world_from_scene"],
-        lane_center_xy=arr["lane_center_xy"], lane_center_offsets=arr["lane_center_offsets"],
-        lane_center_id=arr["lane_center_id"], ego_spec=EgoSpec(**meta["ego"]), split=meta["split"],
+        obs=_observation(arr, meta, payloads), expert_future=arr["expert_future"],
+        expert_future_10hz=arr["expert_future_10hz"], future_jpeg=payloads[M_FUTURE], world=world,
+        world_from_scene=arr["world_from_scene"], lane_center_xy=arr["lane_center_xy"],
+        lane_center_offsets=arr["lane_center_offsets"], lane_center_id=arr["lane_center_id"],
+        ego_spec=EgoSpec(**meta["ego"]), split=meta["split"],
     )
 
 
@@ -296,13 +294,12 @@ class SceneDataset:
     def targets(self, i: int) -> tuple[Observation, np.ndarray, bytes]:
         """(observation, expert_future (8, 3), future_jpeg) without decoding the world arrays (training reads)."""
         p = self._payloads(i, range(len(MEMBERS)))
-        obs = decode_observation(p, where=self.where(i))
-        arr = _load_npz_keys(p[M_NPZ], ("expert_future",), self.where(i))
-        return obs, arr["expert_future"], p[M_FUTURE]
+        where = self.where(i)
+        arr = _load_npz(p[M_NPZ], where, _OBS_KEYS + ("expert_future",))  # one parse of the npz
+        return _observation(arr, _load_meta(p[M_JSON], where), p), arr["expert_future"], p[M_FUTURE]
 
     def observation(self, i: int) -> Observation:
-        p = self._payloads(i, (M_NPZ, M_JSON, M_CAM0, M_CAM1))
-        return decode_observation(p + [b""], where=self.where(i))
+        return decode_observation(self._payloads(i, (M_NPZ, M_JSON, M_CAM0, M_CAM1)), where=self.where(i))
 
     def shard_of(self, i: int) -> tuple[int, int]:
         """(shard position, row within shard) of scene ``i``."""
