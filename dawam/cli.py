@@ -39,8 +39,7 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def load_run(run_dir: Path, which: str = "best", device: str = "cpu") -> tuple[Any, Any, Any]:
     """(model, TrainConfig, vocab) of a run's checkpoint (``best``, ``latest`` or a step)."""
-    import numpy as np
-
+    from bank.io import load_vocab
     from dawam.checkpoint import load_checkpoint, resolve
     from dawam.config import TrainConfig
     from dawam.model.dawam import DAWAM
@@ -49,9 +48,9 @@ def load_run(run_dir: Path, which: str = "best", device: str = "cpu") -> tuple[A
     path = resolve(run_dir, which)
     state, _, meta = load_checkpoint(path, with_train_state=False)
     cfg = from_dict(TrainConfig, meta["config"])
-    vocab = np.load(cfg.data.vocab, allow_pickle=False).astype(np.float32)
+    vocab = load_vocab(cfg.data.vocab)
     model = DAWAM(cfg.model, vocab)
-    model.load_inference_state_dict({k: v for k, v in state.items()})
+    model.load_inference_state_dict(state)
     model.to(device).eval()
     return model, cfg, vocab
 

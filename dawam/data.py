@@ -35,7 +35,6 @@ def select_columns(labels: np.ndarray, have: list[str], want: tuple[str, ...], w
 @dataclass(frozen=True)
 class DataPaths:
     shards: Path
-    vocab: Path
     labels: Path | None = None
     negatives: Path | None = None
 
@@ -43,16 +42,14 @@ class DataPaths:
 class PlanningDataset(torch.utils.data.Dataset):
     """One item per scene of ``split``; safe in multi-worker DataLoaders (files open lazily per worker)."""
 
-    def __init__(self, paths: DataPaths, split: str | None, *, image_hw: tuple[int, int],
+    def __init__(self, paths: DataPaths, split: str | None, vocab: np.ndarray, *, image_hw: tuple[int, int],
                  factors: tuple[str, ...], max_negatives: int = 16, with_targets: bool = True,
                  label_mode: str = "v1", cache: bool = False):
         self.paths = paths
         self.scenes = SceneDataset(paths.shards, split)
         if len(self.scenes) == 0:
             raise ValueError(f"{paths.shards}: no scenes in split {split!r}")
-        self.vocab = np.load(paths.vocab, allow_pickle=False).astype(np.float32)
-        if self.vocab.ndim != 3 or self.vocab.shape[2] != 3:
-            raise ValueError(f"{paths.vocab}: expected a K×8×3 vocabulary, got {self.vocab.shape}")
+        self.vocab = vocab  # (K, 8, 3): labelled online when the label table lacks a scene
         self.image_hw = image_hw
         self.columns = label_columns(factors)
         self.max_negatives = max_negatives

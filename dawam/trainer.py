@@ -27,6 +27,7 @@ from dawam.checkpoint import list_checkpoints, load_checkpoint, resolve, save_ch
 from dawam.config import TrainConfig
 from dawam.data import DataPaths, PlanningDataset
 from dawam.losses import compute_losses, match_expert
+from bank.io import load_vocab
 from dawam.model.dawam import DAWAM
 from pipeline.common import atomic_write_json, write_manifest
 from pipeline.config import to_dict
@@ -36,13 +37,6 @@ def resolve_device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     return torch.device(name)
-
-
-def load_vocab(path: str | Path) -> np.ndarray:
-    v = np.load(path, allow_pickle=False)
-    if v.ndim != 3 or v.shape[1:] != (8, 3):
-        raise ValueError(f"{path}: expected a K×8×3 vocabulary, got {v.shape}")
-    return v.astype(np.float32)
 
 
 class _TrainForward(nn.Module):
@@ -153,11 +147,11 @@ class Trainer:
         for key in ("shards", "vocab"):
             if not getattr(d, key):
                 raise ValueError(f"data.{key} is required (see `dawam train --help`)")
-        self.vocab = load_vocab(d.vocab)
+        self.vocab = load_vocab(d.vocab)  # bank.io: (K, 8, 3) float32, validated
         use_mined = d.negatives and cfg.hard_negatives == "on" and cfg.negatives == "mined"
-        self.paths = DataPaths(shards=Path(d.shards), vocab=Path(d.vocab), labels=Path(d.labels) if d.labels else None,
+        self.paths = DataPaths(shards=Path(d.shards), labels=Path(d.labels) if d.labels else None,
                                negatives=Path(d.negatives) if use_mined else None)
-        self.train_ds = PlanningDataset(self.paths, d.train_split, image_hw=cfg.model.image_hw,
+        self.train_ds = PlanningDataset(self.paths, d.train_split, self.vocab, image_hw=cfg.model.image_hw,
                                         factors=cfg.model.factors, max_negatives=d.max_negatives, cache=d.cache)
         self.model = DAWAM(cfg.model, self.vocab).to(self.device)
         if cfg.init_from:
