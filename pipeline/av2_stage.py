@@ -8,7 +8,7 @@ from typing import Any
 
 from pipeline.common import eprint, sha256_file, write_manifest
 from pipeline.config import field_help, to_dict
-from pipeline.parallel import map_units
+from pipeline.parallel import collect, map_units
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -87,18 +87,12 @@ def run_import_av2(log_dirs: list[Path], out_dir: Path, cfg: ImportAv2Config | N
         raise FileNotFoundError(f"no Argoverse 2 log directories (with annotations.feather) in {log_dirs}")
     units = [_Unit(d, out_dir, cfg) for d in logs]
     results = map_units(_import_one, units, workers=cfg.workers, desc="import-av2", unit="log")
-    inputs: dict[str, str] = {}
-    written, rejected = [], []
-    for u, r in zip(units, results):
-        if r.ok and r.value:
-            inputs.update(r.value["inputs"])
-            written.append(r.value["file"])
-        else:
-            rejected.append({"input": str(u.log_dir), "reason": r.error})
-            eprint(f"import-av2: rejected {u.log_dir}: {r.error}")
+    records, rejected, resumed = collect(results, logs, "import-av2")
+    inputs = {path: sha for rec in records for path, sha in rec["inputs"].items()}
+    written = [rec["file"] for rec in records]
     counts = {"logs": len(logs), "logs_written": len(written), "logs_rejected": len(rejected)}
     config = {k: v for k, v in to_dict(cfg).items() if k not in ("workers", "force")}
     write_manifest(out_dir, stage="import-av2", config=config, inputs=inputs,
                    counts=counts, rejected=rejected, extra={"logs": sorted(written)})
-    eprint(f"import-av2: {len(written)}/{len(logs)} logs -> {out_dir}")
+    eprint(f"import-av2: {len(written)}/{len(logs)} logs ({resumed} already there) -> {out_dir}")
     return {"counts": counts, "rejected": rejected}

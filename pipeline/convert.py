@@ -16,7 +16,7 @@ from typing import Any
 
 from pipeline.common import atomic_write_json, eprint, sha256_bytes, sha256_file, write_manifest
 from pipeline.config import field_help, to_dict
-from pipeline.parallel import Backend, map_units
+from pipeline.parallel import Backend, collect, map_units
 from pipeline.scenes import SceneConfig, cut_scenes
 from pipeline.shard import SHARD_FORMAT_VERSION, write_shard
 from pipeline.types import LAYOUT_VERSION
@@ -125,18 +125,13 @@ def run_convert(inputs: list[str | Path], out_dir: str | Path, cfg: ConvertConfi
         raise ValueError(f"log file names must be unique (they name the shards); duplicates: {dup}")
     backend: Backend | None = cfg.backend or None  # type: ignore[assignment]
     results = map_units(_convert_one, units, workers=cfg.workers, backend=backend, desc="convert", unit="log")
-    shards, rejected, inputs_hash = [], [], {}
+    records, rejected, resumed = collect(results, [u.log_path for u in units], "convert")
+    inputs_hash = {rec["input"]: rec["input_sha256"] for rec in records}
     skipped: Counter[str] = Counter()
-    for unit, res in zip(units, results):
-        if res.ok and res.value is not None:
-            rec = res.value
-            inputs_hash[str(unit.log_path)] = rec["input_sha256"]
-            skipped.update(rec["skipped"])
-            shards.append({k: rec[k] for k in ("file", "split", "log_id", "dataset", "num_scenes", "scene_ids",
-                                               "shard_sha256", "shard_bytes", "skipped")})
-        else:
-            rejected.append({"input": str(unit.log_path), "reason": res.error})
-            eprint(f"convert: rejected {unit.log_path}: {res.error}")
+    for rec in records:
+        skipped.update(rec["skipped"])
+    shards = [{k: rec[k] for k in ("file", "split", "log_id", "dataset", "num_scenes", "scene_ids", "shard_sha256",
+                                   "shard_bytes", "skipped")} for rec in records]
     shards.sort(key=lambda s: (s["split"], s["file"]))
     by_split = Counter()
     for s in shards:
@@ -156,7 +151,6 @@ def run_convert(inputs: list[str | Path], out_dir: str | Path, cfg: ConvertConfi
     write_manifest(out_dir, stage="convert", config=cfg_dict, inputs=inputs_hash, counts=counts, rejected=rejected,
                    extra={"layout_version": LAYOUT_VERSION, "shard_format_version": SHARD_FORMAT_VERSION,
                           "shards": shards})
-    resumed = sum(1 for r in results if r.ok and r.value and r.value.get("resumed"))
     eprint(f"convert: {counts['scenes']} scenes from {len(shards)}/{len(logs)} logs "
            f"({resumed} already done, {len(rejected)} rejected) -> {out_dir}")
     return json.loads((out_dir / "manifest.json").read_text())

@@ -111,8 +111,3 @@ def collect(results: Sequence[UnitResult[Any]], names: Sequence[Any], stage: str
             rejected.append({"input": str(names[r.index]), "reason": r.error})
             eprint(f"{stage}: failed {names[r.index]}: {r.error}")
     return values, rejected, resumed
-
-
-def summarize_failures(results: Sequence[UnitResult[Any]], names: Sequence[str]) -> list[dict[str, str]]:
-    """``rejected`` manifest entries of the units that failed."""
-    return [{"input": str(names[r.index]), "reason": r.error} for r in results if not r.ok]

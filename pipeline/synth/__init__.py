@@ -39,7 +39,7 @@ def run_synth(out_dir: Path, num_logs: int, seed: int, cfg: SynthConfig, workers
     """
     from pipeline.common import eprint, write_manifest
     from pipeline.config import to_dict
-    from pipeline.parallel import map_units, summarize_failures
+    from pipeline.parallel import collect, map_units
 
     if num_logs < 0:
         raise ValueError(f"num_logs must be >= 0, got {num_logs}")
@@ -48,8 +48,7 @@ def run_synth(out_dir: Path, num_logs: int, seed: int, cfg: SynthConfig, workers
     fn = partial(_write_one, out_dir=str(out), seed=int(seed), cfg=cfg)
     indices = list(range(num_logs))
     results = map_units(fn, indices, workers=workers, desc="synth", unit="log")
-    ok = [r.value for r in results if r.ok and r.value is not None]
-    rejected = summarize_failures(results, [log_name(seed, i) for i in indices])
+    ok, rejected, _ = collect(results, [log_name(seed, i) for i in indices], "synth")
     scenarios: dict[str, int] = {}
     for i in indices:
         s = scenario_for(seed, i, cfg)
