@@ -7,14 +7,13 @@ overrides (dotted keys, e.g. ``--set optim.lr=1e-3 --set model.future=none``). U
 from __future__ import annotations
 
 import argparse
-import os
 import json
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import ConfigError, HelpFormatter
+from pipeline.config import HelpFormatter, run_command
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -181,17 +180,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = build_parser().parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:
-        if os.environ.get("DAWAM_DEBUG"):
-            raise
-        print(f"dawam {args.command}: error: {e} (set DAWAM_DEBUG=1 for the traceback)", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"dawam {args.command}: interrupted (rerun to resume)", file=sys.stderr)
-        return 130
+    return run_command("dawam", build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -7,12 +7,11 @@ one library function. Run ``dawam-pipeline STAGE --help`` for every flag.
 from __future__ import annotations
 
 import argparse
-import os
 import sys
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import ConfigError, HelpFormatter, add_config_args, load_config, overrides_from_args
+from pipeline.config import HelpFormatter, add_config_args, load_config, overrides_from_args, run_command
 
 
 def _config_arg(p: argparse.ArgumentParser, table: str) -> None:
@@ -212,18 +211,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except (ConfigError, FileNotFoundError, ValueError) as e:
-        if os.environ.get("DAWAM_DEBUG"):
-            raise
-        print(f"dawam-pipeline {args.command}: error: {e} (set DAWAM_DEBUG=1 for the traceback)", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"dawam-pipeline {args.command}: interrupted (rerun the same command to resume)", file=sys.stderr)
-        return 130
+    return run_command("dawam-pipeline", build_parser().parse_args(argv))
 
 
 if __name__ == "__main__":

@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import os
+import sys
 import tomllib
 import types
 import typing
@@ -199,3 +201,18 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         if action.default is None or action.default is argparse.SUPPRESS or action.default is False:
             return action.help or ""
         return super()._get_help_string(action)
+
+
+def run_command(prog: str, args: argparse.Namespace) -> int:
+    """Run a parsed subcommand (``args.func``): user errors become one line on stderr and exit code 2 (the traceback
+    with ``DAWAM_DEBUG=1``); Ctrl-C exits 130 with a resume hint."""
+    try:
+        return int(args.func(args) or 0)
+    except (ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:
+        if os.environ.get("DAWAM_DEBUG"):
+            raise
+        print(f"{prog} {args.command}: error: {e} (set DAWAM_DEBUG=1 for the traceback)", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"{prog} {args.command}: interrupted (rerun the same command to resume)", file=sys.stderr)
+        return 130
