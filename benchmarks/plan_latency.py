@@ -12,26 +12,49 @@ import time
 import torch
 
 
-def latency_ms(cfg, device: str, reps: int, vocab_size: int) -> float:
+def random_vocab(size: int, seed: int = 0) -> torch.Tensor:
+    """(size, 8, 3) trajectories with driving-like spreads (x 10 m, y 2 m, yaw 0.1 rad)."""
+    g = torch.Generator().manual_seed(seed)
+    return torch.randn(size, 8, 3, generator=g) * torch.tensor([10.0, 2.0, 0.1])
+
+
+def random_inputs(cfg, batch: int, device: str):
+    """A ModelInput of random frames / ego status at the config's image size."""
     from dawam.batch import ModelInput
+
+    h, w = cfg.image_hw
+    return ModelInput(frames=torch.rand(batch, 2, 3, h, w), ego_status=torch.randn(batch, 5),
+                      command=torch.ones(batch, dtype=torch.long)).to(device)
+
+
+def bf16_on_cuda(device: str) -> torch.autocast:
+    return torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=device == "cuda")
+
+
+def seconds_per_call(fn, device: str, reps: int, warmup: int = 3) -> float:
+    """Mean wall seconds of ``fn()`` after ``warmup`` calls, synchronising CUDA around the timed loop."""
+    for _ in range(warmup):
+        fn()
+    if device == "cuda":
+        torch.cuda.synchronize()
+    t0 = time.perf_counter()
+    for _ in range(reps):
+        fn()
+    if device == "cuda":
+        torch.cuda.synchronize()
+    return (time.perf_counter() - t0) / reps
+
+
+def latency_ms(cfg, device: str, reps: int, vocab_size: int) -> float:
     from dawam.model.dawam import DAWAM
 
-    vocab = torch.randn(vocab_size, 8, 3) * torch.tensor([10.0, 2.0, 0.1])
-    model = DAWAM(cfg, vocab).to(device).eval()
-    h, w = cfg.image_hw
-    inp = ModelInput(frames=torch.rand(1, 2, 3, h, w), ego_status=torch.randn(1, 5),
-                     command=torch.ones(1, dtype=torch.long)).to(device)
-    with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=device == "cuda"):
-        for _ in range(3):
+    model = DAWAM(cfg, random_vocab(vocab_size)).to(device).eval()
+    inp = random_inputs(cfg, 1, device)
+    def plan() -> None:
+        with bf16_on_cuda(device):
             model.plan(inp)
-        if device == "cuda":
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        for _ in range(reps):
-            model.plan(inp)
-        if device == "cuda":
-            torch.cuda.synchronize()
-    return (time.perf_counter() - t0) / reps * 1000
+
+    return 1000 * seconds_per_call(plan, device, reps)
 
 
 def main() -> None:

@@ -8,34 +8,31 @@ Uses synthetic tensors of the right shapes (no data pipeline), so it measures th
 from __future__ import annotations
 
 import argparse
-import time
 
 import torch
 
 
 def bench(cfg, device: str, batch: int, steps: int, vocab_size: int = 256) -> float:
-    from dawam.batch import ModelInput, TrainTargets
+    from dawam.batch import TrainTargets
     from dawam.losses import LossConfig, compute_losses, match_expert
     from dawam.model.dawam import DAWAM
+    from plan_latency import bf16_on_cuda, random_inputs, random_vocab, seconds_per_call
 
-    g = torch.Generator().manual_seed(0)
-    vocab = torch.randn(vocab_size, 8, 3, generator=g) * torch.tensor([10.0, 2.0, 0.1])
+    vocab = random_vocab(vocab_size)
     model = DAWAM(cfg, vocab).to(device)
     opt = torch.optim.AdamW([p for p in model.parameters() if p.requires_grad], lr=1e-4)
     h, w = cfg.image_hw
     n = cfg.num_candidates
-    inp = ModelInput(frames=torch.rand(batch, 2, 3, h, w), ego_status=torch.randn(batch, 5),
-                     command=torch.ones(batch, dtype=torch.long)).to(device)
+    inp = random_inputs(cfg, batch, device)
     targets = TrainTargets(future_frame=torch.rand(batch, 3, h, w), candidates=vocab[:n][None].repeat(batch, 1, 1, 1),
                            candidate_valid=torch.ones(batch, n, dtype=torch.bool),
                            is_negative=torch.zeros(batch, n, dtype=torch.bool),
                            labels=torch.rand(batch, n, len(cfg.factors) + 1), expert=vocab[0][None].repeat(batch, 1, 1)
                            ).to(device)
-    use_bf16 = device == "cuda"
     loss_cfg = LossConfig()
 
     def step() -> None:
-        with torch.autocast(device_type=device, dtype=torch.bfloat16, enabled=use_bf16):
+        with bf16_on_cuda(device):  # forward and loss only; backward outside autocast
             idx = match_expert(targets.candidates, targets.expert, targets.candidate_valid, targets.is_negative)
             out = model(inp, targets.candidates, targets.candidate_valid, future_frame=targets.future_frame,
                         expert_index=idx)
@@ -46,16 +43,7 @@ def bench(cfg, device: str, batch: int, steps: int, vocab_size: int = 256) -> fl
         opt.step()
         model.after_optimizer_step(1)
 
-    for _ in range(2):
-        step()
-    if device == "cuda":
-        torch.cuda.synchronize()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        step()
-    if device == "cuda":
-        torch.cuda.synchronize()
-    return batch * steps / (time.perf_counter() - t0)
+    return batch / seconds_per_call(step, device, steps, warmup=2)
 
 
 def main() -> None:

@@ -17,6 +17,7 @@ import numpy as np
 from pipeline.common import atomic_save_npy, atomic_write_json, eprint, read_manifest, sha256_file, write_manifest
 from pipeline.config import field_help, to_dict
 from pipeline.parallel import collect, map_units
+from pipeline.pdm import LabelCol, build_context, score
 from pipeline.shard import iter_shard, list_shards
 
 LABEL_FORMAT_VERSION = 1
@@ -56,8 +57,6 @@ def load_trajectories(path: str | Path) -> np.ndarray:
 
 def label_scenes(scenes: Any, trajectories: np.ndarray, mode: str = "v1") -> tuple[np.ndarray, np.ndarray]:
     """Label ``trajectories`` (K×8×3) and each scene's expert in every scene → (S, K, F), (S, F) float32."""
-    from pipeline.pdm import build_context, score
-
     vocab_rows, expert_rows = [], []
     for scene in scenes:
         ctx = build_context(scene.world, ego=scene.ego_spec, mode=mode)
@@ -67,16 +66,8 @@ def label_scenes(scenes: Any, trajectories: np.ndarray, mode: str = "v1") -> tup
         expert_rows.append(m[-1])
     k = trajectories.shape[0]
     if not vocab_rows:
-        from pipeline.pdm import LabelCol
-
         return np.zeros((0, k, len(LabelCol)), np.float32), np.zeros((0, len(LabelCol)), np.float32)
     return np.stack(vocab_rows), np.stack(expert_rows)
-
-
-def _pdms_col() -> int:
-    from pipeline.pdm import LabelCol
-
-    return int(LabelCol.PDMS)
 
 
 @dataclass(frozen=True)
@@ -110,7 +101,7 @@ def _label_one(unit: _Unit) -> dict[str, Any]:
         "split": unit.split, "vocab_file": f"labels/{unit.split}/{stem}.vocab.npy",
         "expert_file": f"labels/{unit.split}/{stem}.expert.npy", "num_scenes": len(scenes),
         "scene_ids": [s.obs.scene_id for s in scenes],
-        "expert_pdms_mean": float(expert_labels[:, _pdms_col()].mean()) if len(scenes) else None,
+        "expert_pdms_mean": float(expert_labels[:, LabelCol.PDMS].mean()) if len(scenes) else None,
     }
     atomic_write_json(done, rec)
     return rec
@@ -118,8 +109,6 @@ def _label_one(unit: _Unit) -> dict[str, Any]:
 
 def run_label(shard_dir: str | Path, vocab: str | Path, out_dir: str | Path, cfg: LabelStageConfig
               ) -> dict[str, Any]:
-    from pipeline.pdm import LabelCol
-
     shard_dir, out_dir, vocab = Path(shard_dir), Path(out_dir), Path(vocab)
     traj = load_trajectories(vocab)  # validate before starting workers
     shards = list_shards(shard_dir, cfg.split or None)

@@ -244,9 +244,9 @@ def _route(log: LogSegment, tab: _LogTables, path_poses: np.ndarray, cfg: SceneC
     for n, (j, a, b) in enumerate(seq):
         c = lanes[j].center_xy
         s = polyline_arclength(c)
-        s_a = 0.0 if n == 0 else float(project_to_polyline(path_poses[a:a + 1, :2], c)[0])
+        s_a = float(project_to_polyline(path_poses[a:a + 1, :2], c)[0])
         if n == 0:
-            s_a = max(0.0, float(project_to_polyline(path_poses[a:a + 1, :2], c)[0]) - 30.0)
+            s_a = max(0.0, s_a - 30.0)  # the first lane also covers a stretch behind the ego
         nxt = seq[n + 1][0] if n + 1 < len(seq) else None
         is_successor = nxt is not None and lanes[nxt].lane_id in lanes[j].successors
         s_b = s[-1] if (nxt is None or is_successor) else float(project_to_polyline(path_poses[b:b + 1, :2], c)[0])
