@@ -7,7 +7,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.common import eprint, sha256_file, write_manifest
-from pipeline.config import field_help, to_dict
+from pipeline.config import field_help, manifest_config
 from pipeline.parallel import collect, map_units
 
 
@@ -91,8 +91,7 @@ def run_import_av2(log_dirs: list[Path], out_dir: Path, cfg: ImportAv2Config | N
     inputs = {path: sha for rec in records for path, sha in rec["inputs"].items()}
     written = [rec["file"] for rec in records]
     counts = {"logs": len(logs), "logs_written": len(written), "logs_rejected": len(rejected)}
-    config = {k: v for k, v in to_dict(cfg).items() if k not in ("workers", "force")}
-    write_manifest(out_dir, stage="import-av2", config=config, inputs=inputs,
+    write_manifest(out_dir, stage="import-av2", config=manifest_config(cfg), inputs=inputs,
                    counts=counts, rejected=rejected, extra={"logs": sorted(written)})
     eprint(f"import-av2: {len(written)}/{len(logs)} logs ({resumed} already there) -> {out_dir}")
     return {"counts": counts, "rejected": rejected}

@@ -127,6 +127,15 @@ def to_dict(cfg: Any) -> dict[str, Any]:
     return conv(cfg)
 
 
+EXECUTION_KEYS: tuple[str, ...] = ("workers", "backend", "force")
+
+
+def manifest_config(cfg: Any) -> dict[str, Any]:
+    """The config as a manifest records it: without the keys that change only how a stage runs
+    (:data:`EXECUTION_KEYS`), so the same outputs get the same manifest whatever ``--workers`` was."""
+    return {k: v for k, v in to_dict(cfg).items() if k not in EXECUTION_KEYS}
+
+
 def load_toml(path: str | Path, table: str | None = None) -> dict[str, Any]:
     path = Path(path)
     try:

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from pipeline.common import atomic_write_json, eprint, sha256_bytes, sha256_file, write_manifest
-from pipeline.config import field_help, to_dict
+from pipeline.config import field_help, manifest_config, to_dict
 from pipeline.parallel import Backend, collect, map_units
 from pipeline.scenes import SceneConfig, cut_scenes
 from pipeline.shard import SHARD_FORMAT_VERSION, write_shard
@@ -116,7 +116,6 @@ def run_convert(inputs: list[str | Path], out_dir: str | Path, cfg: ConvertConfi
     logs = expand_inputs(inputs)
     if not logs:
         raise FileNotFoundError(f"no .mcap logs found in {[str(p) for p in inputs]}")
-    cfg_dict = to_dict(cfg)
     scene_hash = sha256_bytes(json.dumps(to_dict(cfg.scenes), sort_keys=True).encode())[:16]
     units = [_Unit(p, out_dir, cfg.split_of(p), cfg.scenes, scene_hash, cfg.force) for p in logs]
     stems = Counter(_unit_stem(p) for p in logs)
@@ -145,10 +144,7 @@ def run_convert(inputs: list[str | Path], out_dir: str | Path, cfg: ConvertConfi
         "skipped_t0": dict(sorted(skipped.items())),
         "bytes": sum(s["shard_bytes"] for s in shards),
     }
-    cfg_dict.pop("workers", None)
-    cfg_dict.pop("backend", None)
-    cfg_dict.pop("force", None)
-    write_manifest(out_dir, stage="convert", config=cfg_dict, inputs=inputs_hash, counts=counts, rejected=rejected,
+    write_manifest(out_dir, stage="convert", config=manifest_config(cfg), inputs=inputs_hash, counts=counts, rejected=rejected,
                    extra={"layout_version": LAYOUT_VERSION, "shard_format_version": SHARD_FORMAT_VERSION,
                           "shards": shards})
     eprint(f"convert: {counts['scenes']} scenes from {len(shards)}/{len(logs)} logs "

@@ -15,7 +15,7 @@ from typing import Any, Literal
 import numpy as np
 
 from pipeline.common import atomic_save_npy, atomic_write_json, eprint, read_manifest, sha256_file, write_manifest
-from pipeline.config import field_help, to_dict
+from pipeline.config import field_help, manifest_config
 from pipeline.parallel import collect, map_units
 from pipeline.pdm import LabelCol, build_context, score
 from pipeline.shard import iter_shard, list_shards
@@ -126,7 +126,7 @@ def run_label(shard_dir: str | Path, vocab: str | Path, out_dir: str | Path, cfg
               "expert_pdms_mean": (sum(pdms) / n_scenes) if n_scenes else None}
     src = read_manifest(shard_dir)
     write_manifest(
-        out_dir, stage="label", config=to_dict(cfg) | {"workers": None, "backend": None, "force": None},
+        out_dir, stage="label", config=manifest_config(cfg),
         inputs={str(vocab): vocab_sha} | {e["shard"]: e["shard_sha256"] for e in entries},
         counts=counts, rejected=rejected,
         extra={"label_format_version": LABEL_FORMAT_VERSION, "columns": [c.name for c in LabelCol],

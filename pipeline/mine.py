@@ -45,7 +45,7 @@ from typing import Any, Final, Literal
 import numpy as np
 
 from pipeline.common import atomic_path, atomic_write_json, eprint, read_manifest, sha256_file, write_manifest
-from pipeline.config import field_help, to_dict
+from pipeline.config import field_help, manifest_config, to_dict
 from pipeline.parallel import collect, map_units
 from pipeline.shard import iter_shard, list_shards
 from pipeline.types import FUTURE_POSES, LOG_DT_S, Scene
@@ -571,7 +571,7 @@ def run_mine(shard_dir: str | Path, bank_dir: str | Path, out_dir: str | Path, c
         "per_kind": per_kind,
     }
     write_manifest(
-        out_dir, stage="mine", config=to_dict(cfg) | {"workers": None, "backend": None, "force": None},
+        out_dir, stage="mine", config=manifest_config(cfg),
         inputs={str(bank_dir / "bank.json"): bsha} | {e["shard"]: e["shard_sha256"] for e in entries},
         counts=counts, rejected=rejected,
         extra={"mine_format_version": MINE_FORMAT_VERSION, "columns": [c.name for c in LabelCol],
