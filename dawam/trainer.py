@@ -30,6 +30,7 @@ from dawam.losses import compute_losses, match_expert
 from bank.io import load_vocab
 from dawam.model.dawam import DAWAM
 from pipeline.common import atomic_write_json, write_manifest
+from pipeline.shard import list_shards
 from pipeline.config import to_dict
 
 
@@ -151,6 +152,7 @@ class Trainer:
         use_mined = d.negatives and cfg.hard_negatives == "on" and cfg.negatives == "mined"
         self.paths = DataPaths(shards=Path(d.shards), labels=Path(d.labels) if d.labels else None,
                                negatives=Path(d.negatives) if use_mined else None)
+        self.has_val_split = bool(list_shards(d.shards, d.val_split))
         self.train_ds = PlanningDataset(self.paths, d.train_split, self.vocab, image_hw=cfg.model.image_hw,
                                         factors=cfg.model.factors, max_negatives=d.max_negatives, cache=d.cache)
         self.model = DAWAM(cfg.model, self.vocab).to(self.device)
@@ -247,20 +249,13 @@ class Trainer:
     # -- validation -----------------------------------------------------------------------------------------------
     def evaluate(self) -> dict[str, float] | None:
         from dawam.evaluate import evaluate
-        from pipeline.shard import list_shards
 
         d = self.cfg.data
-        if not list_shards(d.shards, d.val_split):
+        if not self.has_val_split:
             return None
-        label_table = None
-        if d.labels:
-            from pipeline.label_stage import LabelTable
-
-            label_table = LabelTable(d.labels)
         self.model.eval()
         res = evaluate(self.model, d.shards, d.val_split, self.vocab, image_hw=self.cfg.model.image_hw,
-                       device=str(self.device), max_scenes=d.val_max_scenes or None, label_table=label_table,
-                       baselines=False)
+                       device=str(self.device), max_scenes=d.val_max_scenes or None, baselines=False)
         return {f"val_{k}": v for k, v in res.table["dawam"].items()}
 
     # -- state ------------------------------------------------------------------------------------------------------
