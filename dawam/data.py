@@ -43,8 +43,7 @@ class PlanningDataset(torch.utils.data.Dataset):
     """One item per scene of ``split``; safe in multi-worker DataLoaders (files open lazily per worker)."""
 
     def __init__(self, paths: DataPaths, split: str | None, vocab: np.ndarray, *, image_hw: tuple[int, int],
-                 factors: tuple[str, ...], max_negatives: int = 16, with_targets: bool = True,
-                 label_mode: str = "v1", cache: bool = False):
+                 factors: tuple[str, ...], max_negatives: int = 16, label_mode: str = "v1", cache: bool = False):
         self.paths = paths
         self.scenes = SceneDataset(paths.shards, split)
         if len(self.scenes) == 0:
@@ -53,7 +52,6 @@ class PlanningDataset(torch.utils.data.Dataset):
         self.image_hw = image_hw
         self.columns = label_columns(factors)
         self.max_negatives = max_negatives
-        self.with_targets = with_targets
         self.label_mode = label_mode
         self._labels: Any = None
         self._negatives: Any = None
@@ -98,11 +96,6 @@ class PlanningDataset(torch.utils.data.Dataset):
         return out
 
     def _load(self, i: int) -> dict[str, torch.Tensor]:
-        if not self.with_targets:
-            obs = self.scenes.observation(i)
-            out = observation_features(obs, self.image_hw)
-            out["index"] = torch.tensor(i)
-            return out
         obs, expert, future_jpeg = self.scenes.targets(i)
         out = observation_features(obs, self.image_hw)
         out["index"] = torch.tensor(i)
