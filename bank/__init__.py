@@ -3,8 +3,15 @@
 Imports numpy and torch only (never ``pipeline`` or ``dawam``). See ``docs/bank.md``.
 """
 
-from bank.augment import (augment_experts, interpolate_2hz_to_10hz, mirror, perturb_heading, perturb_lateral,
-                          perturb_longitudinal, resample_10hz_to_2hz)
+from bank.augment import (
+                          augment_experts,
+                          interpolate_2hz_to_10hz,
+                          mirror,
+                          perturb_heading,
+                          perturb_lateral,
+                          perturb_longitudinal,
+                          resample_10hz_to_2hz,
+)
 from bank.io import BankFormatError, TrajectoryBank, load_bank, load_vocab, write_bank, write_vocab
 from bank.kmeans import KMeansResult, build_vocabulary, coverage  # (the kmeans function: bank.kmeans.kmeans)
 from bank.retrieval import DISTANCES, Retriever, pairwise_distance

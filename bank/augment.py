@@ -17,15 +17,11 @@ from typing import Any
 
 import numpy as np
 
-from bank.schema import (MIRRORED_COMMAND, PARENT_FIELD, POSES_10HZ, POSES_2HZ, STRIDE_10HZ_TO_2HZ, SourceKind,
-                         TrajCol)
+from bank.schema import MIRRORED_COMMAND, PARENT_FIELD, POSES_2HZ, POSES_10HZ, STRIDE_10HZ_TO_2HZ, SourceKind, TrajCol
+from dawam_core.se2 import wrap_angle
 
 _MIN_STEP_M = 1e-3  # below this much progress per step a trajectory counts as standing still (no heading change)
 
-
-def wrap_angle(yaw_rad: np.ndarray) -> np.ndarray:
-    """Wrap angles to [-pi, pi)."""
-    return (np.asarray(yaw_rad) + np.pi) % (2.0 * np.pi) - np.pi
 
 
 def _check(poses: np.ndarray, name: str = "poses") -> np.ndarray:

@@ -14,10 +14,7 @@ Every file is written to a temporary name and renamed into place; ``bank.json`` 
 
 from __future__ import annotations
 
-import hashlib
 import json
-import os
-import tempfile
 import zipfile
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -26,8 +23,18 @@ from typing import Any
 
 import numpy as np
 
-from bank.schema import (BANK_VERSION, INFO_FILE, META_FIELDS, META_FILE, POSES_10HZ, POSES_10HZ_FILE, POSES_2HZ,
-                         POSES_FILE, vocab_filename)
+from bank.schema import (
+    BANK_VERSION,
+    INFO_FILE,
+    META_FIELDS,
+    META_FILE,
+    POSES_2HZ,
+    POSES_10HZ,
+    POSES_10HZ_FILE,
+    POSES_FILE,
+    vocab_filename,
+)
+from dawam_core.io import atomic_path, atomic_write_json, json_default, npz_bytes, sha256_file
 
 
 class BankFormatError(ValueError):
@@ -61,38 +68,12 @@ class TrajectoryBank:
 
 
 def _atomic_write(path: Path, write: Callable[[Any], None]) -> str:
-    """Write through ``write(file_object)`` to a temporary file next to ``path``, rename it; return the sha256."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
+    """Write through ``write(file_object)`` atomically (:func:`dawam_core.io.atomic_path`); return the sha256."""
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as f:
             write(f)
-        digest = _sha256(Path(tmp))
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        digest = sha256_file(tmp)
     return digest
-
-
-def _sha256(path: Path, chunk: int = 1 << 22) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        while b := f.read(chunk):
-            h.update(b)
-    return h.hexdigest()
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.integer):
-        return int(o)
-    if isinstance(o, np.floating):
-        return float(o)
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"bank info: value of type {type(o).__name__} is not JSON serialisable")
 
 
 def _check_poses(name: str, poses: Any, steps: int) -> np.ndarray:
@@ -140,16 +121,6 @@ def _normalise_meta(meta: Mapping[str, Any], n: int, where: str) -> dict[str, np
     return out
 
 
-def _save_npz(f: Any, arrays: dict[str, np.ndarray]) -> None:
-    # Our own uncompressed zip with fixed timestamps and sorted members: byte-identical output, no pickle.
-    with zipfile.ZipFile(f, mode="w", compression=zipfile.ZIP_STORED) as z:
-        for name in sorted(arrays):
-            info = zipfile.ZipInfo(f"{name}.npy", date_time=(1980, 1, 1, 0, 0, 0))
-            info.external_attr = 0o644 << 16
-            with z.open(info, mode="w", force_zip64=True) as member:
-                np.lib.format.write_array(member, arrays[name], allow_pickle=False)
-
-
 # ------------------------------------------------------------------------------------------------------- public API
 
 
@@ -176,13 +147,13 @@ def write_bank(out_dir: str | Path, poses: np.ndarray, poses_10hz: np.ndarray, m
     if p10.shape[0] != n:
         raise ValueError(f"poses has {n} entries but poses_10hz has {p10.shape[0]}")
     m = _normalise_meta(meta, n, "write_bank")
-    info_text = json.dumps(dict(info or {}), sort_keys=True, default=_json_default)  # fail before writing anything
+    info_text = json.dumps(dict(info or {}), sort_keys=True, default=json_default)  # fail before writing anything
 
     digests = {
         POSES_FILE: _atomic_write(out / POSES_FILE, lambda f: np.lib.format.write_array(f, p2, allow_pickle=False)),
         POSES_10HZ_FILE: _atomic_write(out / POSES_10HZ_FILE,
                                        lambda f: np.lib.format.write_array(f, p10, allow_pickle=False)),
-        META_FILE: _atomic_write(out / META_FILE, lambda f: _save_npz(f, m)),
+        META_FILE: _atomic_write(out / META_FILE, lambda f: f.write(npz_bytes(dict(sorted(m.items()))))),
     }
     doc = {
         "bank_version": BANK_VERSION,
@@ -194,8 +165,7 @@ def write_bank(out_dir: str | Path, poses: np.ndarray, poses_10hz: np.ndarray, m
         },
         "info": json.loads(info_text),
     }
-    text = json.dumps(doc, indent=2, sort_keys=True) + "\n"
-    _atomic_write(out / INFO_FILE, lambda f: f.write(text.encode()))
+    atomic_write_json(out / INFO_FILE, doc)
 
 
 def _load_npy(path: Path, mmap: bool, shape: tuple[int, ...]) -> np.ndarray:
@@ -212,13 +182,14 @@ def _load_npy(path: Path, mmap: bool, shape: tuple[int, ...]) -> np.ndarray:
     return arr
 
 
-def load_bank(bank_dir: str | Path, mmap: bool = True, verify: bool = False) -> TrajectoryBank:
+def load_bank(bank_dir: str | Path, mmap: bool = True, verify: bool = True) -> TrajectoryBank:
     """Load a bank directory written by :func:`write_bank`.
 
     Args:
         bank_dir: the directory.
         mmap: memory-map the pose arrays read-only (shared page cache across workers) instead of reading them.
-        verify: also check the sha256 of every file against ``bank.json`` (reads every byte once).
+        verify: check the sha256 of every file against ``bank.json`` (reads every byte once; on by default so a
+            file that changed behind its description is caught).
 
     Raises:
         BankFormatError: a file is missing, corrupt, has another version, shape or dtype, or fails verification;
@@ -244,7 +215,7 @@ def load_bank(bank_dir: str | Path, mmap: bool = True, verify: bool = False) -> 
             if not path.is_file():
                 raise BankFormatError(f"{path}: missing bank file")
             want = files.get(name, {}).get("sha256")
-            if want != _sha256(path):
+            if want != sha256_file(path):
                 raise BankFormatError(f"{path}: sha256 does not match {INFO_FILE} (file changed or corrupt)")
 
     poses = _load_npy(root / POSES_FILE, mmap, (n, POSES_2HZ, 3))

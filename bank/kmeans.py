@@ -17,6 +17,7 @@ import torch
 
 from bank.retrieval import DISTANCES, Retriever
 from bank.schema import POSES_2HZ, TrajCol
+from dawam_core.se2 import wrap_angle
 
 # Rows of the (N, k) distance matrix per chunk in the assignment step: about 128 MiB of float32.
 _ASSIGN_BUDGET = 1 << 25
@@ -183,7 +184,7 @@ def build_vocabulary(poses: np.ndarray, k: int, seed: int, *, yaw_weight_m: floa
     res = kmeans(trajectory_features(p, yaw_weight_m), k, seed=seed, iters=iters, tol=tol, device=device,
                  batch_size=batch_size)
     vocab = res.centers.reshape(k, POSES_2HZ, 3).astype(np.float64)
-    vocab[..., TrajCol.YAW] = (vocab[..., TrajCol.YAW] / yaw_weight_m + np.pi) % (2 * np.pi) - np.pi
+    vocab[..., TrajCol.YAW] = wrap_angle(vocab[..., TrajCol.YAW] / yaw_weight_m)
     vocab = vocab.astype(np.float32)
     return (vocab, res) if return_result else vocab
 

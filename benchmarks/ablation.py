@@ -44,7 +44,7 @@ def main() -> None:
     from dawam.evaluate import evaluate
     from dawam.recipes import tiny_cpu
     from dawam.trainer import Trainer
-    from pipeline.label_stage import LabelTable
+    from pipeline.formats.labels import LabelTable
 
     d = args.demo_dir
     vocab = sorted((d / "bank").glob("vocab_*.npy"))[0]

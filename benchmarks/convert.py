@@ -26,12 +26,12 @@ def main() -> None:
     import torch
 
     torch.set_num_threads(1)
-    from pipeline.logio import read_log, write_log
+    from pipeline.formats.shard import write_shard
+    from pipeline.log import read_log, write_log
     from pipeline.render.camera import render_log_camera
     from pipeline.scenes import cut_scenes
-    from pipeline.shard import write_shard
-    from pipeline.synth import SynthConfig
-    from pipeline.synth.generate import simulate
+    from pipeline.sources.synth import SynthConfig
+    from pipeline.sources.synth.generate import simulate
 
     cfg = SynthConfig(duration_s=args.duration_s)
     with tempfile.TemporaryDirectory() as tmp:

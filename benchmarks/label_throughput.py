@@ -147,8 +147,8 @@ def av2_benchmark(cands: np.ndarray, repeat: int) -> None:
     """The same vocabulary on the real Argoverse 2 scenes (../shared/data/av2), when present."""
     root = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "av2"
     try:
-        from pipeline.av2 import import_av2_log
         from pipeline.scenes import cut_scenes
+        from pipeline.sources.av2 import import_av2_log
     except ImportError:
         return
     logs = sorted(p for p in root.iterdir() if p.is_dir()) if root.exists() else []

@@ -39,10 +39,10 @@ from bank.augment import augment_experts  # noqa: E402
 from bank.io import write_bank  # noqa: E402
 from bank.retrieval import Retriever  # noqa: E402
 from bank.schema import SourceKind  # noqa: E402
-from pipeline.common import write_manifest  # noqa: E402
-from pipeline.mine import MineConfig, run_mine  # noqa: E402
+from dawam_core.manifest import write_manifest
+from pipeline.formats.shard import iter_shard, list_shards, write_shard
+from pipeline.mining import MineConfig, run_mine
 from pipeline.scenes import cut_scenes  # noqa: E402
-from pipeline.shard import iter_shard, list_shards, write_shard  # noqa: E402
 
 TIMES: dict[str, float] = defaultdict(float)
 
@@ -58,7 +58,7 @@ def _timed(name: str, fn):
 
 
 def synthetic_shards(root: Path, num_scenes: int) -> Path:
-    from pipeline.synth import SynthConfig, generate_log
+    from pipeline.sources.synth import SynthConfig, generate_log
 
     ok, buf = cv2.imencode(".jpg", np.zeros((1, 1, 3), np.uint8))
     jpeg = buf.tobytes()

@@ -12,7 +12,7 @@ import time
 import numpy as np
 
 from pipeline.render.camera import FrontRenderer, default_camera, encode_jpeg
-from pipeline.synth import SynthConfig, generate_log, simulate
+from pipeline.sources.synth import SynthConfig, generate_log, simulate
 
 
 def main() -> None:

@@ -13,10 +13,11 @@ import torch
 
 
 def bench(cfg, device: str, batch: int, steps: int, vocab_size: int = 256) -> float:
+    from plan_latency import bf16_on_cuda, random_inputs, random_vocab, seconds_per_call
+
     from dawam.batch import TrainTargets
     from dawam.losses import LossConfig, compute_losses, match_expert
     from dawam.model.dawam import DAWAM
-    from plan_latency import bf16_on_cuda, random_inputs, random_vocab, seconds_per_call
 
     vocab = random_vocab(vocab_size)
     model = DAWAM(cfg, vocab).to(device)

@@ -13,7 +13,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import HelpFormatter, run_command
+from dawam_core.cli import HelpFormatter, run_command
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
@@ -42,7 +42,7 @@ def load_run(run_dir: Path, which: str = "best", device: str = "cpu") -> tuple[A
     from dawam.checkpoint import load_checkpoint, resolve
     from dawam.config import TrainConfig
     from dawam.model.dawam import DAWAM
-    from pipeline.config import from_dict
+    from dawam_core.config import from_dict
 
     path = resolve(run_dir, which)
     state, _, meta = load_checkpoint(path, with_train_state=False)
@@ -56,12 +56,12 @@ def load_run(run_dir: Path, which: str = "best", device: str = "cpu") -> tuple[A
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from dawam.evaluate import evaluate
-    from pipeline.common import atomic_write_json, atomic_write_text
+    from dawam_core.io import atomic_write_json, atomic_write_text
 
     model, cfg, vocab = load_run(args.run, args.checkpoint, args.device)
     label_table = None
     if cfg.data.labels and not args.no_label_table:
-        from pipeline.label_stage import LabelTable
+        from pipeline.formats.labels import LabelTable
 
         try:
             label_table = LabelTable(cfg.data.labels)
@@ -86,7 +86,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     import torch
 
     from dawam.evaluate import batch_inputs
-    from pipeline.shard import SceneDataset
+    from pipeline.formats.shard import SceneDataset
 
     model, cfg, _ = load_run(args.run, args.checkpoint, args.device)
     shard_dir, _, idx = args.scene.rpartition(":")

@@ -7,7 +7,7 @@ from typing import Literal
 
 from dawam.losses import LossConfig
 from dawam.model.config import ModelConfig
-from pipeline.config import field_help
+from dawam_core.config import field_help
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -16,7 +16,7 @@ import numpy as np
 import torch
 
 from dawam.features import decode_frame, observation_features
-from pipeline.shard import SceneDataset
+from pipeline.formats.shard import SceneDataset
 
 
 def label_columns(factors: tuple[str, ...]) -> tuple[str, ...]:
@@ -64,14 +64,14 @@ class PlanningDataset(torch.utils.data.Dataset):
 
     def _label_table(self) -> Any:
         if self._labels is None and self.paths.labels is not None:
-            from pipeline.label_stage import LabelTable
+            from pipeline.formats.labels import LabelTable
 
             self._labels = LabelTable(self.paths.labels)
         return self._labels
 
     def _negative_table(self) -> Any:
         if self._negatives is None and self.paths.negatives is not None:
-            from pipeline.mine import NegativeTable
+            from pipeline.mining import NegativeTable
 
             self._negatives = NegativeTable(self.paths.negatives)
         return self._negatives
@@ -81,8 +81,8 @@ class PlanningDataset(torch.utils.data.Dataset):
         table = self._label_table()
         if table is not None and scene_id in table:
             return select_columns(table.vocab_labels(scene_id), table.columns, self.columns, scene_id)
-        from pipeline.label_stage import label_scenes
         from pipeline.pdm import LabelCol
+        from pipeline.pdm import label_scenes
 
         vocab, _ = label_scenes([self.scenes[i]], self.vocab.astype(np.float64), self.label_mode)
         return select_columns(vocab[0], [c.name for c in LabelCol], self.columns, scene_id)

@@ -14,7 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.common import atomic_write_json, atomic_write_text, eprint
+from dawam_core.console import eprint
+from dawam_core.io import atomic_write_json, atomic_write_text
 
 
 @dataclass(frozen=True)

@@ -16,7 +16,7 @@ import torch
 
 from dawam.batch import ModelInput
 from dawam.features import observation_features
-from pipeline.shard import SceneDataset
+from pipeline.formats.shard import SceneDataset
 from pipeline.types import FUTURE_DT_S, FUTURE_POSES, EgoStatusCol, Observation
 
 TABLE_COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")

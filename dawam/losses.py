@@ -24,7 +24,7 @@ import torch
 import torch.nn.functional as F
 
 from dawam.batch import ModelInput, TrainTargets
-from pipeline.config import field_help
+from dawam_core.config import field_help
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import tomllib
 from pathlib import Path
 from typing import Any
 
+import tomllib
+
 from dawam.config import TrainConfig
-from pipeline.config import ConfigError, from_dict, load_toml
+from dawam_core.config import ConfigError, from_dict, load_toml
 
 RECIPE_DIR = Path(__file__).parent / "recipes"
 

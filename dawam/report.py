@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.common import atomic_write_text
+from dawam_core.io import atomic_write_text
 
 COLOURS_BGR = {"dawam": (40, 40, 220), "expert": (40, 160, 40), "constant_velocity": (0, 140, 255)}
 
@@ -72,8 +72,8 @@ def plan_pictures(out: Path, pictures_dir: Path, count: int = 4) -> list[str]:
 
     from dawam.cli import load_run
     from dawam.evaluate import batch_inputs, constant_velocity_trajectory
-    from pipeline.bev import render_bev
-    from pipeline.shard import SceneDataset
+    from pipeline.formats.shard import SceneDataset
+    from pipeline.render.bev import render_bev
 
     model, cfg, _ = load_run(out / "run", "best")
     ds = SceneDataset(out / "shards", "test")

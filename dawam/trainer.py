@@ -21,17 +21,18 @@ import numpy as np
 import torch
 from torch import nn
 
+from bank.io import load_vocab
 from dawam import dist
 from dawam.batch import ModelInput, TrainTargets
 from dawam.checkpoint import list_checkpoints, load_checkpoint, resolve, save_checkpoint
 from dawam.config import TrainConfig
 from dawam.data import DataPaths, PlanningDataset
 from dawam.losses import compute_losses, match_expert
-from bank.io import load_vocab
 from dawam.model.dawam import DAWAM
-from pipeline.common import atomic_write_json, write_manifest
-from pipeline.shard import list_shards
-from pipeline.config import to_dict
+from dawam_core.config import to_dict
+from dawam_core.io import atomic_write_json
+from dawam_core.manifest import write_manifest
+from pipeline.formats.shard import list_shards
 
 
 def resolve_device(name: str) -> torch.device:

@@ -11,7 +11,8 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from pipeline.config import HelpFormatter, add_config_args, load_config, overrides_from_args, run_command
+from dawam_core.cli import HelpFormatter, run_command
+from dawam_core.config import add_config_args, load_config, overrides_from_args
 
 
 def _config_arg(p: argparse.ArgumentParser, table: str) -> None:
@@ -35,7 +36,8 @@ def _load(cls: type, args: argparse.Namespace, table: str, extra: dict[str, Any]
 
 
 def _cmd_synth(args: argparse.Namespace) -> int:
-    from pipeline.synth import SynthConfig, run_synth
+    from pipeline.sources.synth import SynthConfig
+    from pipeline.stages.synth import run_synth
 
     cfg = _load(SynthConfig, args, "synth")
     run_synth(args.out, num_logs=args.logs, seed=args.seed, cfg=cfg, workers=args.workers)
@@ -43,14 +45,14 @@ def _cmd_synth(args: argparse.Namespace) -> int:
 
 
 def _cmd_import_av2(args: argparse.Namespace) -> int:
-    from pipeline.av2_stage import ImportAv2Config, run_import_av2
+    from pipeline.stages.import_av2 import ImportAv2Config, run_import_av2
 
     summary = run_import_av2(args.log_dirs, args.out, _load(ImportAv2Config, args, "import_av2"))
     return 0 if summary["counts"]["logs_written"] else 1
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
-    from pipeline.convert import ConvertConfig, run_convert
+    from pipeline.stages.convert import ConvertConfig, run_convert
 
     extra: dict[str, Any] = {}
     if args.split:
@@ -64,7 +66,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
-    from pipeline.info import describe
+    from pipeline.stages.info import describe
 
     print(describe(args.dir))
     return 0
@@ -82,7 +84,7 @@ def _cmd_score_scene(args: argparse.Namespace) -> int:
 
 
 def _cmd_label(args: argparse.Namespace) -> int:
-    from pipeline.label_stage import LabelStageConfig, run_label
+    from pipeline.stages.label import LabelStageConfig, run_label
 
     cfg = _load(LabelStageConfig, args, "label")
     man = run_label(args.shards, args.vocab, args.out, cfg)
@@ -90,7 +92,7 @@ def _cmd_label(args: argparse.Namespace) -> int:
 
 
 def _cmd_build_bank(args: argparse.Namespace) -> int:
-    from pipeline.bank_stage import BuildBankConfig, run_build_bank
+    from pipeline.stages.build_bank import BuildBankConfig, run_build_bank
 
     cfg = _load(BuildBankConfig, args, "build_bank")
     run_build_bank(args.shards, args.out, cfg)
@@ -98,7 +100,7 @@ def _cmd_build_bank(args: argparse.Namespace) -> int:
 
 
 def _cmd_mine(args: argparse.Namespace) -> int:
-    from pipeline.mine import MineConfig, run_mine
+    from pipeline.mining import MineConfig, run_mine
 
     cfg = _load(MineConfig, args, "mine")
     man = run_mine(args.shards, args.bank, args.out, cfg)
@@ -106,7 +108,7 @@ def _cmd_mine(args: argparse.Namespace) -> int:
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
-    from pipeline.inspection import InspectConfig, run_inspect
+    from pipeline.stages.inspect import InspectConfig, run_inspect
 
     cfg = _load(InspectConfig, args, "inspect")
     run_inspect(args.neg_dir, args.out, cfg, scene=args.scene)
@@ -128,7 +130,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logs", type=int, default=8, help="number of logs")
     p.add_argument("--seed", type=int, default=0, help="seed: same seed, identical bytes")
     p.add_argument("--workers", type=int, default=0, help="worker processes (0 = inline)")
-    from pipeline.synth import SynthConfig
+    from pipeline.sources.synth import SynthConfig
 
     _config_flags(p, "synth", SynthConfig)
     p.set_defaults(func=_cmd_synth)
@@ -137,13 +139,13 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("import-av2", "Convert Argoverse 2 sensor logs into layout-v1 MCAP logs (needs the 'av2' extra).")
     p.add_argument("log_dirs", nargs="+", type=Path, help="AV2 log directories (or a folder of them)")
     p.add_argument("--out", type=Path, required=True, help="output directory for the .mcap logs")
-    from pipeline.av2_stage import ImportAv2Config
+    from pipeline.stages.import_av2 import ImportAv2Config
 
     _config_flags(p, "import_av2", ImportAv2Config)
     p.set_defaults(func=_cmd_import_av2)
 
     # convert
-    from pipeline.convert import ConvertConfig
+    from pipeline.stages.convert import ConvertConfig
 
     p = add("convert", "Cut MCAP logs into scenes and write WebDataset-layout tar shards (one per log).")
     p.add_argument("logs", nargs="+", type=Path, help=".mcap files or directories containing them")
@@ -165,7 +167,7 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("build-bank", "Collect expert futures into a trajectory bank and cluster k-means vocabularies.")
     p.add_argument("shards", nargs="+", type=Path, help="shard directories")
     p.add_argument("--out", type=Path, required=True, help="bank directory")
-    from pipeline.bank_stage import BuildBankConfig
+    from pipeline.stages.build_bank import BuildBankConfig
 
     _config_flags(p, "build_bank", BuildBankConfig)
     p.set_defaults(func=_cmd_build_bank)
@@ -175,7 +177,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("shards", type=Path, help="shard directory")
     p.add_argument("--vocab", type=Path, required=True, help="K×8×3 .npy trajectories (e.g. BANK/vocab_4096.npy)")
     p.add_argument("--out", type=Path, required=True, help="label directory")
-    from pipeline.label_stage import LabelStageConfig
+    from pipeline.stages.label import LabelStageConfig
 
     _config_flags(p, "label", LabelStageConfig)
     p.set_defaults(func=_cmd_label)
@@ -193,7 +195,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("shards", type=Path, help="shard directory")
     p.add_argument("--bank", type=Path, required=True, help="bank directory (from build-bank)")
     p.add_argument("--out", type=Path, required=True, help="negatives directory")
-    from pipeline.mine import MineConfig
+    from pipeline.mining import MineConfig
 
     _config_flags(p, "mine", MineConfig)
     p.set_defaults(func=_cmd_mine)
@@ -203,7 +205,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("neg_dir", type=Path, help="negatives directory (from mine)")
     p.add_argument("--out", type=Path, required=True, help="output directory")
     p.add_argument("--scene", default=None, help="one scene id (default: a gallery over all scenes)")
-    from pipeline.inspection import InspectConfig
+    from pipeline.stages.inspect import InspectConfig
 
     _config_flags(p, "inspect", InspectConfig)
     p.set_defaults(func=_cmd_inspect)

@@ -12,7 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import field_help
+from dawam_core.config import field_help
+from dawam_core.se2 import rotate_vectors, to_local_poses, to_local_xy, wrap_angle
 from pipeline.geometry import (
     interp_poses,
     points_in_polygon,
@@ -20,10 +21,6 @@ from pipeline.geometry import (
     polyline_headings,
     project_to_polyline,
     resample_polyline,
-    rotate_vectors,
-    to_local_poses,
-    to_local_xy,
-    wrap_angle,
 )
 from pipeline.types import (
     AGENT_FRAMES,

@@ -93,21 +93,14 @@ def straight_log() -> LogSegment:
 
 def write_shard_dir(root: Path, logs: list[LogSegment], splits: dict[str, str] | None = None) -> Path:
     """A shard directory as `convert` writes it (manifest + shards), built in-process without MCAP."""
-    from pipeline.common import write_manifest
+    from pipeline.formats.shard import write_shard_dir as write_dir
     from pipeline.scenes import cut_scenes
-    from pipeline.shard import write_shard
 
-    shards = []
+    groups = []
     for log in logs:
         split = (splits or {}).get(log.log_id, "train")
-        scenes, _ = cut_scenes(log, split=split)
-        rel = f"shards/{split}/{log.log_id}.tar"
-        write_shard(root / rel, scenes)
-        shards.append({"file": rel, "split": split, "log_id": log.log_id, "num_scenes": len(scenes),
-                       "scene_ids": [s.obs.scene_id for s in scenes]})
-    write_manifest(root, stage="convert", config={}, inputs={}, counts={"scenes": sum(s["num_scenes"] for s in shards)},
-                   extra={"shards": shards})
-    return root
+        groups.append((split, log.log_id, cut_scenes(log, split=split)[0]))
+    return write_dir(root, groups)
 
 
 @pytest.fixture(scope="session")
@@ -118,14 +111,14 @@ def tiny_train_data(tmp_path_factory):
     root = tmp_path_factory.mktemp("train_data")
     logs = [make_straight_log(log_id=f"log{i}", speed_mps=5.0 + 2 * i, duration_s=8.0) for i in range(3)]
     write_shard_dir(root / "shards", logs, splits={"log2": "val"})
-    from pipeline.shard import SceneDataset
+    from pipeline.formats.shard import SceneDataset
 
     ds = SceneDataset(root / "shards", "train")
     experts = np.stack([ds[i].expert_future for i in range(len(ds))]).astype(np.float32)
     vocab = np.concatenate([experts] + [perturb_lateral(experts, o) for o in (-3.0, -1.5, 1.5, 3.0)]
                            + [perturb_longitudinal(experts, s) for s in (0.5, 1.5)]).astype(np.float32)
     np.save(root / "vocab.npy", vocab)
-    from pipeline.label_stage import LabelStageConfig, run_label
+    from pipeline.stages.label import LabelStageConfig, run_label
 
     run_label(root / "shards", root / "vocab.npy", root / "labels", LabelStageConfig())
     return root

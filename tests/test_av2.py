@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import shutil
 import sys
@@ -17,7 +16,7 @@ from pipeline.types import OBJECT_TYPES, STATIC_TYPES, AgentCol, DrivingCommand,
 pa = pytest.importorskip("pyarrow", reason="pyarrow (the optional 'av2' extra) is not installed")
 import pyarrow.feather as feather  # noqa: E402
 
-from pipeline.av2 import (  # noqa: E402
+from pipeline.sources.av2 import (
     AV2_CATEGORY_MAP,
     AV2_EGO,
     Av2CategoryWarning,
@@ -502,14 +501,6 @@ def test_real_log_missing_sweep_pose_named(tmp_path):
 # ---------------------------------------------------------------------------------------------------- integration
 
 
-def _has_module(name: str) -> bool:
-    try:
-        return importlib.util.find_spec(name) is not None
-    except ModuleNotFoundError:
-        return False
-
-
-@pytest.mark.skipif(not _has_module("pipeline.render.camera"), reason="pipeline.render.camera not written yet")
 def test_real_log_rendered_camera():
     d = _real_log_dir(REAL_LOGS[1])
     log = import_av2_log(d, render_camera=True)
@@ -521,9 +512,8 @@ def test_real_log_rendered_camera():
     assert img.shape[:2] == (log.camera.height, log.camera.width) and img.std() > 1.0
 
 
-@pytest.mark.skipif(not _has_module("pipeline.logio"), reason="pipeline.logio not written yet")
 def test_real_log_mcap_round_trip(tmp_path):
-    from pipeline.logio import read_log, write_log
+    from pipeline.log import read_log, write_log
 
     log = real_log(REAL_LOGS[1])
     path = tmp_path / "av2.mcap"

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-
 import sys
 
 import numpy as np
@@ -121,14 +120,16 @@ def test_load_bank_errors_name_the_file(tmp_path):
     with pytest.raises(BankFormatError, match="bank.npy"):
         load_bank(tmp_path)
     (tmp_path / schema.POSES_FILE).write_bytes(good[:-4] + b"\0\0\0\1")  # same size, different content
-    load_bank(tmp_path)  # shapes still fine ...
+    load_bank(tmp_path, verify=False)  # shapes still fine ...
     with pytest.raises(BankFormatError, match="bank.npy: sha256 does not match"):
-        load_bank(tmp_path, verify=True)  # ... but verification catches it
+        load_bank(tmp_path)  # ... but verification (the default) catches the changed .npy behind its .json
     (tmp_path / schema.POSES_FILE).write_bytes(good)
 
+    good_meta = (tmp_path / schema.META_FILE).read_bytes()
     (tmp_path / schema.META_FILE).write_bytes(b"not a zip")
     with pytest.raises(BankFormatError, match="bank_meta.npz"):
         load_bank(tmp_path)
+    (tmp_path / schema.META_FILE).write_bytes(good_meta)
 
     doc = json.loads((tmp_path / schema.INFO_FILE).read_text())
     (tmp_path / schema.INFO_FILE).write_text(json.dumps({**doc, "bank_version": 99}))
@@ -476,6 +477,6 @@ def test_bank_imports_only_numpy_and_torch():
                 [node.module or ""] if isinstance(node, ast.ImportFrom) and node.level == 0 else [])
             for name in names:
                 top = name.split(".")[0]
-                allowed = {"numpy", "torch", "bank", "__future__"} | set(sys.stdlib_module_names)
-                assert top in allowed, f"{path.name} imports {name}: bank/ may import only numpy and torch"
+                allowed = {"numpy", "torch", "bank", "dawam_core", "__future__"} | set(sys.stdlib_module_names)
+                assert top in allowed, f"{path.name} imports {name}: bank/ may import only numpy, torch and the dawam_core floor"
     assert retrieval.DISTANCES == ("ade", "fde", "max")

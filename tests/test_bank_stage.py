@@ -2,12 +2,11 @@
 
 from __future__ import annotations
 
-
 import numpy as np
 
 from bank.io import load_bank
-from pipeline.bank_stage import BuildBankConfig, run_build_bank
 from pipeline.cli import main as pipe_main
+from pipeline.stages.build_bank import BuildBankConfig, run_build_bank
 
 
 def test_build_bank(tiny_train_data, tmp_path):

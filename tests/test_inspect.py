@@ -9,10 +9,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.bev import EXPERT_BGR, FAILURE_BGR, Trajectory, default_view, ego_box_xy, render_bev
-from pipeline.inspection import InspectConfig, run_inspect, summarise
-from pipeline.mine import MineConfig, NegativeTable, run_mine
+from pipeline.mining import MineConfig, NegativeTable, run_mine
+from pipeline.render.bev import EXPERT_BGR, FAILURE_BGR, Trajectory, default_view, ego_box_xy, render_bev
 from pipeline.scenes import cut_scenes
+from pipeline.stages.inspect import InspectConfig, run_inspect, summarise
 from tests.test_mine import make_bank, make_log, shard_dir, shifted
 
 AV2_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "av2"
@@ -129,7 +129,7 @@ def _av2_available() -> None:
 def test_mine_argoverse_logs(tmp_path):
     """Both AV2 logs: cut scenes (rendered camera), bank = their experts + mirrored/perturbed copies, mine, inspect."""
     _av2_available()
-    from pipeline.av2 import import_av2_log
+    from pipeline.sources.av2 import import_av2_log
 
     if importlib.util.find_spec("pipeline.render") is None:
         pytest.skip("pipeline.render (the camera renderer needed for scenes of camera-less AV2 logs) is missing")
@@ -146,7 +146,7 @@ def mine_av2(logs, root: Path, cfg: MineConfig | None = None, inspect_scenes: in
     from bank.augment import augment_experts
     from bank.io import write_bank
     from bank.schema import SourceKind
-    from pipeline.shard import iter_shard
+    from pipeline.formats.shard import iter_shard
 
     shards, _ = shard_dir(root / "shards", logs, stride_s)
     scenes = [s for p in sorted((root / "shards/shards/train").glob("*.tar")) for s in iter_shard(p)]

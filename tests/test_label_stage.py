@@ -8,8 +8,9 @@ import numpy as np
 import pytest
 
 from pipeline.cli import main as pipe_main
-from pipeline.label_stage import LabelStageConfig, LabelTable, load_trajectories, run_label
+from pipeline.formats.labels import LabelTable
 from pipeline.pdm import LabelCol
+from pipeline.stages.label import LabelStageConfig, load_trajectories, run_label
 from tests.conftest import SHARED_DATA, make_straight_log, write_shard_dir
 
 

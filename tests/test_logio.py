@@ -15,8 +15,8 @@ from mcap.reader import make_reader
 from mcap.writer import Writer as McapWriter
 from mcap_protobuf.decoder import DecoderFactory
 
-from pipeline import logio
-from pipeline.logio import LOG_INFO_NAME, LogValidationError, read_log, write_log
+from dawam_core import rotation
+from pipeline.log import LOG_INFO_NAME, LogValidationError, layout, read_log, write, write_log
 from pipeline.types import (
     AgentCol,
     AgentFrames,
@@ -156,16 +156,16 @@ def test_round_trip(tmp_path: Path) -> None:
 def test_reader_accepts_lz4_and_json(tmp_path: Path, compression: str, encoding: str) -> None:
     log = make_log(seconds=1.5)
     path = tmp_path / "log.mcap"
-    logio._write_log(log, path, compression=compression, message_encoding=encoding)
+    write._write_log(log, path, compression=compression, message_encoding=encoding)
     assert_logs_equal(log, read_log(path))
 
 
 def test_yaw_round_trip_accuracy() -> None:
     yaw = np.linspace(-2 * np.pi + 1e-9, 2 * np.pi, 100_001)
-    back = logio.quat_xyzw_to_yaw(logio.yaw_to_quat_xyzw(yaw))
+    back = rotation.quat_xyzw_to_yaw(rotation.yaw_to_quat_xyzw(yaw))
     assert np.max(np.abs(back - yaw)) < 1e-14
     # Outside (-2π, 2π] the angle comes back congruent mod 2π.
-    far = logio.quat_xyzw_to_yaw(logio.yaw_to_quat_xyzw(np.array([7.0])))
+    far = rotation.quat_xyzw_to_yaw(rotation.yaw_to_quat_xyzw(np.array([7.0])))
     assert abs(np.angle(np.exp(1j * (far[0] - 7.0)))) < 1e-14
 
 
@@ -178,22 +178,22 @@ def test_file_layout_is_foxglove_and_v1(tmp_path: Path) -> None:
         assert summary is not None
         schemas = {ch.topic: (summary.schemas[ch.schema_id].name, ch.message_encoding)
                    for ch in summary.channels.values()}
-        assert schemas[logio.TOPIC_TF] == ("foxglove.FrameTransform", "protobuf")
-        assert schemas[logio.TOPIC_ANNOTATIONS] == ("foxglove.SceneUpdate", "protobuf")
-        assert schemas[logio.TOPIC_IMAGE] == ("foxglove.CompressedImage", "protobuf")
-        assert schemas[logio.TOPIC_CAMERA_INFO] == ("foxglove.CameraCalibration", "protobuf")
-        assert schemas[logio.TOPIC_ODOM] == ("foxglove.Odometry", "protobuf")
-        assert schemas[logio.TOPIC_COMMAND] == ("dawam.DrivingCommand", "json")
+        assert schemas[layout.TOPIC_TF] == ("foxglove.FrameTransform", "protobuf")
+        assert schemas[layout.TOPIC_ANNOTATIONS] == ("foxglove.SceneUpdate", "protobuf")
+        assert schemas[layout.TOPIC_IMAGE] == ("foxglove.CompressedImage", "protobuf")
+        assert schemas[layout.TOPIC_CAMERA_INFO] == ("foxglove.CameraCalibration", "protobuf")
+        assert schemas[layout.TOPIC_ODOM] == ("foxglove.Odometry", "protobuf")
+        assert schemas[layout.TOPIC_COMMAND] == ("dawam.DrivingCommand", "json")
         assert all(c.compression == "zstd" for c in summary.chunk_indexes)
         info = next(m.metadata for m in reader.iter_metadata() if m.name == LOG_INFO_NAME)
         assert info["dawam_layout_version"] == "1" and info["base_link_origin"] == "rear_axle"
-        assert set(logio.LOG_INFO_KEYS) <= set(info)
-        lanes = next(d for _, _, _, d in reader.iter_decoded_messages(topics=[logio.TOPIC_LANES]))
+        assert set(layout.LOG_INFO_KEYS) <= set(info)
+        lanes = next(d for _, _, _, d in reader.iter_decoded_messages(topics=[layout.TOPIC_LANES]))
         ent = lanes.entities[0]
         assert ent.id == "lane/la" and [ln.type for ln in ent.lines] == [0, 0, 0]  # LINE_STRIP
         md = {kv.key: kv.value for kv in ent.metadata}
         assert md["successors"] == "lb" and md["is_intersection"] == "0" and md["left_neighbor"] == "lc"
-        ann = next(d for _, _, _, d in reader.iter_decoded_messages(topics=[logio.TOPIC_ANNOTATIONS]))
+        ann = next(d for _, _, _, d in reader.iter_decoded_messages(topics=[layout.TOPIC_ANNOTATIONS]))
         cube = ann.entities[0].cubes[0]
         assert (cube.size.x, cube.size.y, cube.size.z) == (4.8, 2.0, 1.6)
         assert cube.pose.orientation.x == 0.0 and cube.pose.orientation.y == 0.0
@@ -280,7 +280,7 @@ def assert_problem(err: LogValidationError, path: Path, topic: str, log_time_ns:
 
 def _write_bad(tmp_path: Path, log: LogSegment, **kw: Any) -> Path:
     path = tmp_path / "bad.mcap"
-    logio._write_log(log, path, check=False, **kw)
+    write._write_log(log, path, check=False, **kw)
     return path
 
 
@@ -518,7 +518,7 @@ def test_collects_every_problem_up_to_cap(tmp_path: Path) -> None:
     path = _write_bad(tmp_path, log.replace(ego_xyz_m=xyz, agents=AgentFrames(**{**log.agents.__dict__,
                                                                                    "state": st})))
     err = _problems(path)
-    assert err.total == len(st) + 1 > logio.MAX_PROBLEMS
-    assert len(err.problems) == logio.MAX_PROBLEMS
-    assert f"and {err.total - logio.MAX_PROBLEMS} more" in str(err)
+    assert err.total == len(st) + 1 > layout.MAX_PROBLEMS
+    assert len(err.problems) == layout.MAX_PROBLEMS
+    assert f"and {err.total - layout.MAX_PROBLEMS} more" in str(err)
     assert_problem(err, path, "/tf", int(log.pose_time_ns[7]), "NaN/inf")

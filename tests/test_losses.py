@@ -10,8 +10,19 @@ import torch
 import torch.nn.functional as F
 
 from dawam.batch import LabelCol, TrainTargets
-from dawam.losses import (LossConfig, compute_losses, factor_loss, match_expert, pairwise_rank_loss, prediction_loss,
-                          proposal_loss, score_loss, topk_hinge_rank_loss, trajectory_distance, unsafe_mask)
+from dawam.losses import (
+    LossConfig,
+    compute_losses,
+    factor_loss,
+    match_expert,
+    pairwise_rank_loss,
+    prediction_loss,
+    proposal_loss,
+    score_loss,
+    topk_hinge_rank_loss,
+    trajectory_distance,
+    unsafe_mask,
+)
 from dawam.model.config import DEFAULT_FACTORS
 
 

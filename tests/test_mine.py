@@ -11,8 +11,7 @@ import pytest
 from bank.augment import interpolate_2hz_to_10hz
 from bank.io import write_bank
 from bank.schema import SourceKind
-from pipeline.common import write_manifest
-from pipeline.mine import (
+from pipeline.mining import (
     FAILURE_NAMES,
     FailureKind,
     MineConfig,
@@ -27,7 +26,6 @@ from pipeline.mine import (
 )
 from pipeline.pdm import LabelCol
 from pipeline.scenes import cut_scenes
-from pipeline.shard import write_shard
 from pipeline.types import AgentFrames, DrivingCommand, Lane, LogSegment, MapData, MapPolygon, Scene
 from tests.conftest import _jpeg, make_straight_log
 
@@ -94,18 +92,12 @@ def make_bank(path: Path, trajs: list[np.ndarray], log_ids: list[str] | None = N
 
 
 def shard_dir(root: Path, logs: list[LogSegment], stride_s: float = 0.5) -> tuple[Path, list[Scene]]:
+    from pipeline.formats.shard import write_shard_dir
     from pipeline.scenes import SceneConfig
 
-    entries, all_scenes = [], []
-    for log in logs:
-        scenes, _ = cut_scenes(log, SceneConfig(stride_s=stride_s))
-        rel = f"shards/train/{log.log_id}.tar"
-        write_shard(root / rel, scenes)
-        entries.append({"file": rel, "split": "train", "log_id": log.log_id, "num_scenes": len(scenes),
-                        "scene_ids": [s.obs.scene_id for s in scenes]})
-        all_scenes += scenes
-    write_manifest(root, stage="convert", config={}, inputs={}, counts={}, extra={"shards": entries})
-    return root, all_scenes
+    groups = [("train", log.log_id, cut_scenes(log, SceneConfig(stride_s=stride_s))[0]) for log in logs]
+    write_shard_dir(root, groups)
+    return root, [s for _, _, scenes in groups for s in scenes]
 
 
 def _mine(scene: Scene, trajs: list[np.ndarray], cfg: MineConfig):
@@ -190,7 +182,7 @@ def test_select_round_robin_dedup_and_cap():
 
 
 def test_spread_ranks():
-    from pipeline.mine import spread_ranks
+    from pipeline.mining import spread_ranks
 
     assert spread_ranks(5, 10).tolist() == [0, 1, 2, 3, 4]
     r = spread_ranks(1000, 512)

@@ -13,7 +13,15 @@ from dawam.losses import LossConfig, compute_losses, match_expert, training_step
 from dawam.model import DAWAM, CheckpointError, load_vjepa_checkpoint, tiny_model_config, vitl_model_config
 from dawam.model.ema import ema_momentum, ema_pairs, ema_update_
 from dawam.model.lora import LoRALinear, inject_lora, load_lora_state_dict, lora_state_dict, mark_only_lora_trainable
-from dawam.model.vit import VisionTransformer, apply_rope, grid_positions, rope_chunk_dim, rope_cos_sin
+from dawam.model.vit import (
+    VisionTransformer,
+    apply_rope,
+    axis_positions,
+    grid_positions,
+    hierarchical_layers,
+    rope_chunk_dim,
+    rope_cos_sin,
+)
 
 POSE_SCALE = torch.tensor([10.0, 3.0, 0.2])
 
@@ -69,8 +77,36 @@ def test_rope_tables_and_relative_position_equivariance():
 
 
 def test_rope_interpolation_rescales_grid():
+    """2.1's interpolate_rope: i * (ref - 1) / (n - 1), so the first and last patch land on 0 and ref - 1."""
     _, h, w = grid_positions(1, 4, 8, ref_grid=16)
-    assert float(h.max()) == pytest.approx(12.0) and float(w.max()) == pytest.approx(14.0)
+    assert torch.allclose(h.unique(), torch.tensor([0.0, 5.0, 10.0, 15.0]))
+    assert torch.allclose(w.unique(), torch.arange(8.0) * 15 / 7)
+    # The paper's 256x512 input (16x32 patches): rows native, columns at half steps of 15/31.
+    _, h, w = grid_positions(1, 16, 32, ref_grid=16)
+    assert torch.equal(h.unique(), torch.arange(16.0)) and torch.allclose(w.unique(), torch.arange(32.0) * 15 / 31)
+    assert float(w.max()) == 15.0  # the old rule (i * ref / n) gave 15.5 here and 14.0 for n = 8
+    assert torch.equal(axis_positions(1, 16), torch.zeros(1))  # n = 1: no division by zero
+    assert torch.equal(axis_positions(5, None), torch.arange(5.0))  # no rescale (2.0, or rope_interpolate off)
+    t, _, _ = grid_positions(3, 2, 2, ref_grid=16)
+    assert torch.equal(t.unique(), torch.arange(3.0))  # temporal slots stay raw
+
+
+def test_rope_v20_tiled_frequency_layout():
+    """2.0 tiles the chunk/2 frequencies over each axis chunk; 2.1 gives frequency k to the channel pair k."""
+    pos = [torch.tensor([3.0])] * 3
+    c21, _ = rope_cos_sin(*pos, 64)
+    c20, _ = rope_cos_sin(*pos, 64, tiled=True)
+    half = c21[0, 0:20:2]  # the 10 per-axis angles of the t chunk, one per pair in 2.1
+    assert torch.equal(c20[0, :20], torch.cat([half, half])) and torch.equal(c21[0, :20], half.repeat_interleave(2))
+    assert torch.equal(c20[0, 60:], torch.ones(4))
+
+
+def test_hierarchical_layers_follow_the_official_table():
+    assert hierarchical_layers(12, 4) == (2, 5, 8, 11)
+    assert hierarchical_layers(24, 4) == (5, 11, 17, 23)  # ViT-L
+    assert hierarchical_layers(40, 4) == (9, 19, 29, 39)  # ViT-g
+    assert hierarchical_layers(48, 4) == (11, 23, 37, 47)  # ViT-G: not evenly spaced
+    assert hierarchical_layers(2, 2) == (0, 1) and hierarchical_layers(8, 4) == (1, 3, 5, 7)  # non-official depths
 
 
 def test_vit_shapes_names_and_tokenizers():
@@ -90,19 +126,57 @@ def test_vit_shapes_names_and_tokenizers():
         vit(torch.rand(1, 3, 2, 30, 64))
 
 
-def test_vitl_on_meta_device_has_about_300m_params_and_512_tokens():
+def test_vit_v20_layout():
+    vit = tiny_vit(version="2.0")
+    names = set(vit.state_dict())
+    assert {"norm.weight", "norm.bias", "patch_embed.proj.weight", "blocks.1.attn.qkv.weight"} <= names
+    assert not any(n.startswith(("norms_block", "patch_embed_img", "img_mod", "video_mod")) for n in names)
+    x = torch.rand(1, 3, 2, 32, 64)
+    assert vit(x).shape == (1, 8, 48)
+    with pytest.raises(ValueError, match="hierarchical"):
+        vit(x, hierarchical=True)
+    with pytest.raises(ValueError, match="image tokenizer"):
+        vit(x[:, :, :1])
+    with pytest.raises(ValueError, match="2.1"):
+        tiny_model_config(encoder_version="2.0", encoder_features="hierarchical")
+    with pytest.raises(ValueError, match="image tokenizer"):
+        tiny_model_config(encoder_version="2.0", target_clip="image")
+    model = DAWAM(tiny_model_config(encoder_version="2.0"))
+    assert model.encoder.version == "2.0" and model.encoder.rope_ref_grid is None
+
+
+def test_vitl_on_meta_device_has_official_size_paper_lora_and_512_tokens():
     cfg = vitl_model_config()
     assert cfg.grid_hw == (16, 32) and cfg.num_scene_tokens == 512
     with torch.device("meta"):
         model = DAWAM(cfg, torch.zeros(64, 8, 3))
-        enc_params = sum(p.numel() for p in model.encoder.parameters())
         base = sum(p.numel() for n, p in model.encoder.named_parameters() if "lora_" not in n)
-        assert 295e6 < base < 315e6, base
+        assert base == 304_680_960  # the official 2.1 ViT-L (302 tensors)
         lora = sum(p.numel() for n, p in model.encoder.named_parameters() if "lora_" in n)
-        assert lora == 24 * (32 * 1024 + 3 * 1024 * 32 + 32 * 1024 + 1024 * 32)
+        assert lora == 24 * 2 * (32 * 1024 + 1024 * 32) == 3_145_728  # own rank-32 A and B on q and on v
+        assert model.parameter_counts()["trainable"] - lora == sum(
+            p.numel() for n, p in model.named_parameters() if not n.startswith(("encoder.", "target_encoder.")))
+        assert model.lora_modules == [f"blocks.{i}.attn.qkv" for i in sorted(range(24), key=str)]
         assert model.encoder.out_layers == (5, 11, 17, 23)
         z = model.encoder(torch.zeros(1, 3, 2, 256, 512))
-    assert z.shape == (1, 512, 1024) and enc_params > base
+    assert z.shape == (1, 512, 1024)
+
+
+@pytest.mark.parametrize(("qkv_parts", "targets", "count"), [
+    ("qv", "", 3_145_728),  # the paper's (default)
+    ("qkv", "", 4_718_592),
+    ("q", "", 1_572_864),
+    ("", r"blocks\.\d+\.attn\.qkv", 3_145_728),  # one joint adapter on the fused qkv (A r x D, B 3D x r)
+    ("", r"blocks\.\d+\.attn\.(qkv|proj)", 4_718_592),  # the previous default
+    ("qv", r"blocks\.\d+\.attn\.proj", 4_718_592),
+    ("qv", r"blocks\.\d+\.mlp\.fc[12]", 11_010_048),
+])
+def test_lora_placements_vitl_parameter_counts(qkv_parts, targets, count):
+    """The counts docs/model.md lists for each placement (ViT-L, r = 32)."""
+    with torch.device("meta"):
+        enc = VisionTransformer(embed_dim=1024, depth=24, heads=16)
+    inject_lora(enc, rank=32, alpha=32.0, qkv_parts=qkv_parts, targets=targets)
+    assert mark_only_lora_trainable(enc) == count
 
 
 # ------------------------------------------------------------------------------------------ checkpoint
@@ -168,8 +242,11 @@ def test_lora_targets_freezes_base_and_roundtrips():
     vit = tiny_vit()
     x = torch.rand(1, 3, 2, 32, 64)
     before = vit(x).detach()
-    names = inject_lora(vit, r"blocks\.\d+\.attn\.(qkv|proj)", rank=4, alpha=4.0)
+    names = inject_lora(vit, rank=4, alpha=4.0, targets=r"blocks\.\d+\.attn\.proj")
     assert names == ["blocks.0.attn.proj", "blocks.0.attn.qkv", "blocks.1.attn.proj", "blocks.1.attn.qkv"]
+    assert {n for n, _ in vit.blocks[0].attn.qkv.named_parameters()} == {
+        "weight", "bias", "lora_A_q", "lora_B_q", "lora_A_v", "lora_B_v"}
+    assert vit.blocks[0].attn.qkv.lora_B_q.shape == (48, 4) and vit.blocks[0].attn.proj.lora_B.shape == (48, 4)
     assert not isinstance(vit.patch_embed.proj, LoRALinear)  # the suffix "proj" must not catch the tokenizer
     n_train = mark_only_lora_trainable(vit)
     assert n_train == sum(p.numel() for n, p in vit.named_parameters() if "lora_" in n)
@@ -186,7 +263,7 @@ def test_lora_targets_freezes_base_and_roundtrips():
 
     fresh = tiny_vit()
     fresh.load_state_dict({k: v for k, v in vit.state_dict().items() if "lora_" not in k}, strict=False)
-    inject_lora(fresh, r"blocks\.\d+\.attn\.(qkv|proj)", rank=4, alpha=4.0)
+    inject_lora(fresh, rank=4, alpha=4.0, targets=r"blocks\.\d+\.attn\.proj")
     sd = lora_state_dict(vit)
     assert sd and all("lora_" in k for k in sd)
     load_lora_state_dict(fresh, sd)
@@ -194,17 +271,39 @@ def test_lora_targets_freezes_base_and_roundtrips():
     with pytest.raises(ValueError, match="missing"):
         load_lora_state_dict(fresh, {k: v for k, v in list(sd.items())[1:]})
     with pytest.raises(ValueError, match="matched no"):
-        inject_lora(tiny_vit(), r"nothing\.here", 4, 4.0)
+        inject_lora(tiny_vit(), rank=4, alpha=4.0, targets=r"nothing\.here")
+    with pytest.raises(ValueError, match="already adapted"):
+        inject_lora(tiny_vit(), rank=4, alpha=4.0, targets=r"blocks\.\d+\.attn\.qkv")
+    with pytest.raises(ValueError, match="adapts nothing"):
+        inject_lora(tiny_vit(), rank=4, alpha=4.0, qkv_parts="")
+    with pytest.raises(ValueError, match="qkv_parts"):
+        inject_lora(tiny_vit(), rank=4, alpha=4.0, qkv_parts="vq")
+    with pytest.raises(ValueError, match="lora_qkv_parts"):
+        tiny_model_config(lora_qkv_parts="", lora_targets="")
 
 
-def test_lora_qv_leaves_k_untouched():
+def test_lora_qv_separate_adapters_leave_k_untouched():
+    torch.manual_seed(0)
     lin = torch.nn.Linear(6, 18)
-    lora = LoRALinear(lin, 2, 2.0, out_mask=torch.tensor([1.0] * 6 + [0.0] * 6 + [1.0] * 6))
-    torch.nn.init.normal_(lora.lora_B)
+    lora = LoRALinear(lin, 2, 4.0, parts="qv")
+    assert lora.scale == 2.0 and lora.lora_A_q.shape == lora.lora_A_v.shape == (2, 6)
+    assert lora.lora_B_q.shape == lora.lora_B_v.shape == (6, 2) and not hasattr(lora, "lora_A_k")
     x = torch.randn(3, 6)
-    delta = lora(x) - lin(x)
-    assert torch.allclose(delta[:, 6:12], torch.zeros(3, 6))
-    assert delta[:, :6].abs().sum() > 0 and delta[:, 12:].abs().sum() > 0
+    assert torch.equal(lora(x), lin(x))  # B = 0 at init
+    torch.nn.init.normal_(lora.lora_B_q)
+    torch.nn.init.normal_(lora.lora_B_v)
+    delta = (lora(x) - lin(x)).detach()
+    assert torch.equal(delta[:, 6:12], torch.zeros(3, 6))
+    assert torch.allclose(delta[:, :6], 2.0 * x @ lora.lora_A_q.T @ lora.lora_B_q.T, atol=1e-5)
+    assert torch.allclose(delta[:, 12:], 2.0 * x @ lora.lora_A_v.T @ lora.lora_B_v.T, atol=1e-5)
+    # Dropout on the adapter input acts in training passes with gradients only (not in the no-grad target branch)
+    # and leaves the base path alone.
+    drop = LoRALinear(torch.nn.Linear(6, 18), 2, 2.0, parts="qv", dropout=0.5)
+    torch.nn.init.normal_(drop.lora_B_v)
+    ref = drop.eval()(x)
+    assert not torch.equal(drop.train()(x), ref) and torch.equal(drop.train()(x)[:, :12], ref[:, :12])
+    with torch.no_grad():
+        assert torch.equal(drop.train()(x), ref)
 
 
 # ------------------------------------------------------------------------------------------ EMA / target
@@ -233,7 +332,7 @@ def test_ema_update_math_and_only_trainable_weights():
             assert torch.equal(p, target[n])  # frozen base weights are not EMA'd
     assert all(not p.requires_grad for p in model.target_encoder.parameters())
     t_list, o_list = ema_pairs(model.encoder, model.target_encoder)
-    assert len(t_list) == 2 * 4  # A and B of 4 adapted layers
+    assert len(t_list) == 2 * 2 * 2  # A and B of the q and v adapters in 2 blocks
     t = [torch.zeros(3)]
     ema_update_(t, [torch.ones(3)], 0.75)
     assert torch.allclose(t[0], torch.full((3,), 0.25))

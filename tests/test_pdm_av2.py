@@ -15,7 +15,7 @@ pytest.importorskip("pyarrow", reason="the av2 extra (pyarrow) is needed to read
 
 @pytest.fixture(scope="module")
 def av2_scenes():
-    from pipeline.av2 import import_av2_log
+    from pipeline.sources.av2 import import_av2_log
 
     root = shared_data("av2")
     scenes = []

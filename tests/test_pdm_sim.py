@@ -4,8 +4,15 @@ import numpy as np
 import pytest
 
 from pipeline.pdm.metrics import savgol_operator
-from pipeline.pdm.simulate import (DEFAULT_TRACKER, SIM_DT_S, StateCol, fit_profiles,
-                                   initial_state, resample_poses, simulate)
+from pipeline.pdm.simulate import (
+    DEFAULT_TRACKER,
+    SIM_DT_S,
+    StateCol,
+    fit_profiles,
+    initial_state,
+    resample_poses,
+    simulate,
+)
 
 TIMES = np.arange(41) * 0.1
 

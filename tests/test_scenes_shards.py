@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 import torch
 
+from pipeline.formats.shard import MEMBERS, SceneDataset, ShardError, iter_shard, load_index, write_shard
 from pipeline.scenes import SceneConfig, cut_scenes
-from pipeline.shard import SceneDataset, ShardError, iter_shard, load_index, write_shard
 from pipeline.types import AGENT_FRAMES, FUTURE_POSES, HISTORY_STEPS, EgoCol, Observation, Scene
 from tests.conftest import make_straight_log, write_shard_dir
 
@@ -51,7 +51,16 @@ def test_shard_round_trip_and_determinism(tmp_path, straight_log):
     for a, b in zip(scenes, back):
         _assert_scene_equal(a, b)
     idx = load_index(p1)
-    assert idx.shape == (len(scenes), 5, 2)
+    assert idx.shape == (len(scenes), 5, 3) and idx.dtype == np.int64
+    # Still a plain tar for WebDataset users: members in order, and the index points at their bytes and CRCs.
+    import tarfile
+    import zlib
+
+    with tarfile.open(p1) as tar:
+        members = tar.getmembers()
+        assert [m.name for m in members[:5]] == [f"{scenes[0].obs.scene_id}.{x}" for x in MEMBERS]
+        data = tar.extractfile(members[3]).read()
+    assert (idx[0, 3, 0], idx[0, 3, 1], idx[0, 3, 2]) == (members[3].offset_data, len(data), zlib.crc32(data))
 
 
 def _assert_scene_equal(a: Scene, b: Scene) -> None:
@@ -104,9 +113,8 @@ def test_truncated_shard_is_reported(tmp_path):
     tar = d / "shards/train/a.tar"
     data = tar.read_bytes()
     tar.write_bytes(data[: len(data) // 3])
-    ds = SceneDataset(d)
-    with pytest.raises(ShardError, match="a.tar"):
-        ds[len(ds) - 1]
+    with pytest.raises(ShardError, match=r"a\.tar\.idx\.npy: entry .* outside a\.tar"):
+        SceneDataset(d)  # caught when the dataset opens, not mid-training
 
 
 def test_observation_does_not_see_the_future():

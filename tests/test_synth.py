@@ -8,8 +8,10 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.config import ConfigError, from_dict
-from pipeline.synth import SCENARIOS, SynthConfig, generate_log, run_synth, scenario_for, simulate
+from dawam_core.config import ConfigError, from_dict
+from pipeline.log import read_log
+from pipeline.sources.synth import SCENARIOS, SynthConfig, generate_log, scenario_for, simulate
+from pipeline.stages.synth import run_synth
 from pipeline.types import OBJECT_TYPES, PACIFICA, AgentCol, DrivingCommand
 
 SIM_CFG = SynthConfig(duration_s=6.0, camera=False)
@@ -210,13 +212,7 @@ def test_commands_turns_stops_and_pedestrians():
         assert max(np.linalg.norm(v[-1] - v[0]) for v in tracks.values()) > 3.0
 
 
-def _read_log():
-    logio = pytest.importorskip("pipeline.logio")
-    return logio.read_log
-
-
 def test_run_synth_writes_readable_resumable_identical(tmp_path: Path):
-    read_log = _read_log()
     cfg = SynthConfig(duration_s=2.0, image_width=96, image_height=48)
     c1 = run_synth(tmp_path / "a", num_logs=2, seed=11, cfg=cfg)
     assert c1["written"] == 2 and c1["failed"] == 0

@@ -1,7 +1,8 @@
-"""Load official V-JEPA 2.1 encoder weights from a local ``.pt`` file (no downloads).
+"""Load official V-JEPA 2.1 or 2.0 encoder weights from a local ``.pt`` file (no downloads), strictly.
 
 Official files are dicts with sub-dicts ``ema_encoder`` (2.1 ViT-B/L), ``target_encoder`` (2.1 ViT-g/G, 2.0) and
 ``encoder``; parameter names carry DDP/wrapper prefixes ``module.`` and ``backbone.`` (docs/model_reference.md §1.2).
+tests/test_vjepa_golden.py loads the official 2.1 and 2.0 key sets through here and compares the outputs.
 """
 
 from __future__ import annotations
@@ -54,8 +55,11 @@ def select_encoder_state(ckpt: Mapping[str, object], source: str = "<checkpoint>
 def load_encoder_state(encoder: nn.Module, state: Mapping[str, torch.Tensor], source: str = "<state>") -> None:
     """Strictly copy ``state`` into ``encoder``; LoRA adapter tensors of the model are not expected in ``state``.
 
-    Raises CheckpointError listing missing keys, unexpected keys and shape mismatches.
+    The only keys skipped are the encoder's ``unused_checkpoint_keys`` when present (2.0: a leftover ``pos_embed``
+    the RoPE model has no use for). Raises CheckpointError listing missing keys, unexpected keys and shape mismatches.
     """
+    skip = set(getattr(encoder, "unused_checkpoint_keys", ()))
+    state = {k: v for k, v in state.items() if k not in skip}
     own = {k: v for k, v in encoder.state_dict().items() if not any(m in k for m in ADAPTER_MARKERS)}
     missing = sorted(set(own) - set(state))
     unexpected = sorted(set(state) - set(own))
@@ -70,14 +74,14 @@ def load_encoder_state(encoder: nn.Module, state: Mapping[str, torch.Tensor], so
         if shape_bad:
             lines.append(f"  shape mismatches ({len(shape_bad)}): {shape_bad}")
         raise CheckpointError("\n".join(lines))
-    result = encoder.load_state_dict(dict(state), strict=False)
+    result = encoder.load_state_dict(state, strict=False)
     leftover = [k for k in result.missing_keys if not any(m in k for m in ADAPTER_MARKERS)]
     if leftover or result.unexpected_keys:  # cannot happen after the checks above; kept as a guard
         raise CheckpointError(f"{source}: load failed, missing {leftover}, unexpected {result.unexpected_keys}")
 
 
 def load_vjepa_checkpoint(encoder: nn.Module, path: str | Path, key: str | None = None) -> str:
-    """Load a local official V-JEPA 2.1 checkpoint into ``encoder``; returns the sub-dict key used.
+    """Load a local official V-JEPA checkpoint into ``encoder`` (of the same version); returns the sub-dict key used.
 
     ``torch.load(weights_only=True)`` (no pickled code runs), then :func:`select_encoder_state` and
     :func:`load_encoder_state`.

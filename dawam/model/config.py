@@ -1,6 +1,7 @@
 """ModelConfig: every architectural choice and ablation control of DA-WAM as one typed, frozen config.
 
-Defaults follow the paper (V-JEPA 2.1 ViT-L + LoRA, EMA target, action-conditioned dense futures, 32 candidates).
+Defaults follow the paper (V-JEPA 2.1 ViT-L + rank-32 LoRA on q and v, EMA target, action-conditioned dense futures,
+32 candidates).
 :func:`tiny_model_config` gives the CPU-sized variant used by tests and the ``tiny`` recipe; :func:`vitl_model_config`
 is the paper's setup spelled out. docs/model.md explains each key.
 """
@@ -10,7 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 from typing import Literal
 
-from pipeline.config import field_help
+from dawam_core.config import field_help
 
 DEFAULT_FACTORS: tuple[str, ...] = ("NC", "DAC", "EP", "TTC", "C")
 # Factors whose labels are continuous in [0, 1] (MSE); all others are binary-valued (BCE).
@@ -18,6 +19,9 @@ DEFAULT_CONTINUOUS_FACTORS: tuple[str, ...] = ("EP",)
 
 FutureMode = Literal["none", "shared_global", "current_latent", "action_conditioned"]
 EncoderMode = Literal["frozen", "lora", "full"]
+EncoderVersion = Literal["2.0", "2.1"]
+# Projections of the fused attn.qkv with their own LoRA adapter (dawam.model.lora.QKV_PARTS).
+LoRAQKVParts = Literal["", "q", "k", "v", "qk", "qv", "kv", "qkv"]
 TargetMode = Literal["ema", "frozen", "separate", "shared"]
 
 
@@ -32,30 +36,44 @@ class ModelConfig:
                                                         default=(0.485, 0.456, 0.406))
     pixel_std: tuple[float, float, float] = field_help("per-channel std (ImageNet)", default=(0.229, 0.224, 0.225))
 
-    # --- online encoder E_theta: V-JEPA 2.1-compatible ViT ---
+    # --- online encoder E_theta: V-JEPA 2.1 (or 2.0) ViT ---
+    encoder_version: EncoderVersion = field_help(
+        "V-JEPA encoder architecture: 2.1 (paper: norms_block levels, image tokenizer, modality embeddings, "
+        "interpolated RoPE) or 2.0 (one final norm, raw RoPE positions in 2.0's tiled frequency layout; the 2.1-only "
+        "keys rope_interpolate, rope_ref_grid, vit_modality_embed, vit_image_patch_embed do not apply)",
+        default="2.1")
     vit_embed_dim: int = field_help("ViT width D (ViT-L: 1024)", default=1024)
     vit_depth: int = field_help("ViT blocks (ViT-L: 24)", default=24)
     vit_heads: int = field_help("ViT attention heads (ViT-L: 16)", default=16)
     vit_mlp_ratio: float = field_help("ViT MLP hidden / D", default=4.0)
     patch_size: int = field_help("spatial patch size (V-JEPA: 16)", default=16)
     tubelet_size: int = field_help("temporal tubelet (V-JEPA: 2, the two history frames = one slot)", default=2)
-    rope_interpolate: bool = field_help("rescale RoPE h/w positions onto rope_ref_grid (V-JEPA 2.1)", default=True)
-    rope_ref_grid: int = field_help("pretraining patch grid the RoPE positions are rescaled to", default=16)
-    vit_modality_embed: bool = field_help("2.1 img_mod_embed/video_mod_embed parameters", default=True)
-    vit_image_patch_embed: bool = field_help("2.1 patch_embed_img (tubelet-1 Conv3d) parameters", default=True)
+    rope_interpolate: bool = field_help(
+        "2.1: rescale RoPE h/w positions i -> i*(rope_ref_grid-1)/(n-1) as the official interpolate_rope", default=True)
+    rope_ref_grid: int = field_help("2.1: pretraining patch grid the RoPE positions are rescaled to (256/16)",
+                                    default=16)
+    vit_modality_embed: bool = field_help("2.1 img_mod_embed/video_mod_embed parameters (in the official files)",
+                                          default=True)
+    vit_image_patch_embed: bool = field_help("2.1 patch_embed_img (tubelet-1 Conv3d) parameters (in the official "
+                                             "files)", default=True)
     encoder_features: Literal["last", "hierarchical"] = field_help(
-        "scene tokens from the last level (norms_block[-1]) or all hierarchical levels concatenated (n*D)",
+        "scene tokens from the last block (normed by norms_block[-1] in 2.1, norm in 2.0) or all 2.1 hierarchical "
+        "levels concatenated (n*D)",
         default="last")
-    pretrained: str = field_help("local V-JEPA 2.1 checkpoint (.pt) loaded into the encoder; '' = random init",
-                                 default="")
+    pretrained: str = field_help("local official V-JEPA checkpoint (.pt) of encoder_version, loaded strictly into the "
+                                 "encoder; '' = random init", default="")
     encoder: EncoderMode = field_help("online encoder adaptation: frozen | lora | full", default="lora")
-    lora_rank: int = field_help("LoRA rank r", default=32)
-    lora_alpha: float = field_help("LoRA scale numerator (update scaled by alpha/r; alpha=r means no scale)",
-                                   default=32.0)
-    lora_targets: str = field_help("regex (full match) of module names that get LoRA",
-                                   default=r"blocks\.\d+\.attn\.(qkv|proj)")
-    lora_qkv_parts: Literal["qkv", "qv"] = field_help(
-        "which thirds of the fused qkv LoRA adapts (authors' code: q and v only)", default="qkv")
+    lora_rank: int = field_help("LoRA rank r of every adapter (paper: 32)", default=32)
+    lora_alpha: float = field_help("LoRA scale numerator: updates are scaled by alpha/r (alpha = r: no scale, as the "
+                                   "authors)", default=32.0)
+    lora_dropout: float = field_help("dropout on the adapters' input in training (not in the no-grad target branch); "
+                                     "0 = off (the paper and the notes on the authors' code give none)", default=0.0)
+    lora_qkv_parts: LoRAQKVParts = field_help(
+        "projections of every fused blocks.N.attn.qkv that get their own rank-r adapter (own A and B): qv (paper, "
+        "authors), qkv, q, v, ...; '' = none", default="qv")
+    lora_targets: str = field_help(
+        "regex (full match) of further nn.Linear modules that get one adapter on their whole output, e.g. "
+        "blocks\\.\\d+\\.attn\\.proj or blocks\\.\\d+\\.mlp\\.fc[12]; '' = none (paper)", default="")
 
     # --- target encoder (training only) ---
     target: TargetMode = field_help("target encoder policy: ema | frozen | separate | shared", default="ema")
@@ -118,12 +136,19 @@ class ModelConfig:
         unknown = set(self.continuous_factors) - set(self.factors)
         if unknown:
             raise ValueError(f"continuous_factors {sorted(unknown)} are not in factors {self.factors}")
-        if self.target_clip == "image" and not self.vit_image_patch_embed:
-            raise ValueError("target_clip='image' needs vit_image_patch_embed=True")
+        if self.target_clip == "image" and (self.encoder_version == "2.0" or not self.vit_image_patch_embed):
+            raise ValueError("target_clip='image' needs the 2.1 image tokenizer (encoder_version='2.1', "
+                             "vit_image_patch_embed=True)")
+        if self.encoder_features == "hierarchical" and self.encoder_version == "2.0":
+            raise ValueError("encoder_features='hierarchical' needs encoder_version='2.1' (2.0 has one final norm)")
         if self.plan_prior_weight < 0:
             raise ValueError("plan_prior_weight must be >= 0")
         if self.lora_rank < 1:
             raise ValueError("lora_rank must be >= 1")
+        if not 0.0 <= self.lora_dropout < 1.0:
+            raise ValueError(f"lora_dropout must be in [0, 1), got {self.lora_dropout}")
+        if self.encoder == "lora" and not (self.lora_qkv_parts or self.lora_targets):
+            raise ValueError("encoder='lora' needs lora_qkv_parts and/or lora_targets")
 
     # --- derived sizes ---
     @property
@@ -165,7 +190,8 @@ class ModelConfig:
 
 
 def vitl_model_config(**changes: object) -> ModelConfig:
-    """The paper's setup: V-JEPA 2.1 ViT-L/16 on 256x512 (16x32 = 512 tokens), LoRA, EMA target, N = 32."""
+    """The paper's setup: V-JEPA 2.1 ViT-L/16 on 256x512 (16x32 = 512 tokens), rank-32 LoRA on q and v, EMA target,
+    N = 32."""
     return replace(ModelConfig(), **changes)
 
 

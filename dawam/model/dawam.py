@@ -131,15 +131,16 @@ class DAWAM(nn.Module):
         # Online encoder; pretrained weights go in before adapters and before the target copy, so all line up.
         self.encoder = VisionTransformer(
             embed_dim=cfg.vit_embed_dim, depth=cfg.vit_depth, heads=cfg.vit_heads, mlp_ratio=cfg.vit_mlp_ratio,
-            patch_size=cfg.patch_size, tubelet_size=cfg.tubelet_size, levels=cfg.num_hier_levels,
-            rope_ref_grid=cfg.rope_ref_grid if cfg.rope_interpolate else None,
+            patch_size=cfg.patch_size, tubelet_size=cfg.tubelet_size, version=cfg.encoder_version,
+            levels=cfg.num_hier_levels, rope_ref_grid=cfg.rope_ref_grid if cfg.rope_interpolate else None,
             modality_embed=cfg.vit_modality_embed, image_patch_embed=cfg.vit_image_patch_embed)
         if cfg.pretrained:
             load_vjepa_checkpoint(self.encoder, cfg.pretrained)
         self.lora_modules: list[str] = []
         if cfg.encoder == "lora":
-            self.lora_modules = inject_lora(self.encoder, cfg.lora_targets, cfg.lora_rank, cfg.lora_alpha,
-                                            cfg.lora_qkv_parts)
+            self.lora_modules = inject_lora(self.encoder, rank=cfg.lora_rank, alpha=cfg.lora_alpha,
+                                            qkv_parts=cfg.lora_qkv_parts, targets=cfg.lora_targets,
+                                            dropout=cfg.lora_dropout)
             mark_only_lora_trainable(self.encoder)
         elif cfg.encoder == "frozen":
             self.encoder.requires_grad_(False)
@@ -349,7 +350,8 @@ class DAWAM(nn.Module):
             self.target_encoder.load_state_dict(self.encoder.state_dict())
 
     def load_pretrained_encoder(self, path: str | Path, key: str | None = None) -> str:
-        """Load an official V-JEPA 2.1 checkpoint into the online encoder's base weights, then sync the target."""
+        """Load an official V-JEPA checkpoint (of ``cfg.encoder_version``) into the online encoder's base weights,
+        then sync the target."""
         chosen = load_vjepa_checkpoint(self.encoder, path, key)
         self.sync_target()
         return chosen

@@ -14,12 +14,23 @@ from typing import Literal
 
 import numpy as np
 
+from dawam_core.se2 import to_local_xy
 from pipeline.pdm.collision import STOPPED_SPEED_MPS, AgentTracks, FclNarrowphase, boxes_intersect
 from pipeline.pdm.geometry import PolygonGrid, PolygonSet, polygon_intersects_aabb
 from pipeline.pdm.metrics import Polyline
-from pipeline.pdm.simulate import initial_state, resample_poses, simulate
-from pipeline.types import (AGENT_FRAMES, AGENT_TYPES, DRIVABLE_LAYERS, LANE_LAYERS, MAP_LAYERS, OBJECT_TYPES,
-                            PACIFICA, EgoSpec, PlainScene, SceneAgentCol)
+from pipeline.pdm.simulate import initial_state
+from pipeline.types import (
+    AGENT_FRAMES,
+    AGENT_TYPES,
+    DRIVABLE_LAYERS,
+    LANE_LAYERS,
+    MAP_LAYERS,
+    OBJECT_TYPES,
+    PACIFICA,
+    EgoSpec,
+    PlainScene,
+    SceneAgentCol,
+)
 
 Mode = Literal["v1", "v2"]
 MAP_RADIUS_M = 100.0
@@ -82,12 +93,6 @@ class SceneContext:
         return 41 if self.mode == "v1" else 41 - 9
 
 
-def _to_local(xy: np.ndarray, origin: np.ndarray) -> np.ndarray:
-    c, s = np.cos(origin[2]), np.sin(origin[2])
-    d = xy - origin[:2]
-    return np.stack([c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]], axis=-1)
-
-
 def _rot_local(v: np.ndarray, yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
@@ -103,7 +108,7 @@ def _tracks_from_scene(scene: PlainScene, origin: np.ndarray, n_frames: int, sou
     bad = sorted({t for t, p in zip(types, pad) if not p and t not in OBJECT_TYPES})
     if bad:
         raise ValueError(f"{source}: agent_types has unknown object types {bad}; expected one of {OBJECT_TYPES}")
-    center = _to_local(st[..., [SceneAgentCol.CX, SceneAgentCol.CY]], origin)
+    center = to_local_xy(st[..., [SceneAgentCol.CX, SceneAgentCol.CY]], origin)
     yaw = st[..., SceneAgentCol.YAW] - origin[2]
     vel = _rot_local(st[..., [SceneAgentCol.VX, SceneAgentCol.VY]], origin[2])
     hl = 0.5 * st[..., SceneAgentCol.LENGTH]
@@ -123,18 +128,14 @@ def _tracks_from_scene(scene: PlainScene, origin: np.ndarray, n_frames: int, sou
                        is_agent_type=is_agent, stopped=stopped)
 
 
-def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v1",
-                  reference_poses: np.ndarray | None = None, reference_times_s: np.ndarray | None = None,
-                  ego_history: np.ndarray | None = None, source: str = "<scene>") -> SceneContext:
-    """Build the per-scene context.
+def prepare_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v1",
+                    ego_history: np.ndarray | None = None, source: str = "<scene>") -> SceneContext:
+    """The per-scene context without its EP reference (:func:`pipeline.pdm.score.build_context` adds it).
 
     Args:
         scene: plain-array scene (any metric frame; shards use the t0 rear-axle frame).
         ego: ego dimensions (default: Pacifica, NAVSIM's ego).
         mode: "v1" (NAVSIM v1.1 PDMS) or "v2" (EPDMS without EC).
-        reference_poses: optional (R, 3) rear-axle poses of the EP reference in the *scene* frame at
-            ``reference_times_s`` (R,) seconds after t0 (the golden ``ref_poses``/``ref_times``); the t0 ego pose is
-            prepended. None: the built-in PDM-Closed-style planner (:mod:`pipeline.pdm.reference`).
         ego_history: optional (H, 11) v2 history states in the local frame for HC.
         source: name used in error messages.
     """
@@ -162,7 +163,7 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
         if not polygon_intersects_aabb(ring, c0[0] - MAP_RADIUS_M, c0[1] - MAP_RADIUS_M, c0[0] + MAP_RADIUS_M,
                                        c0[1] + MAP_RADIUS_M):
             continue
-        rings.append(_to_local(ring, origin))
+        rings.append(to_local_xy(ring, origin))
         layers.append(layer)
         ids.append(str(scene.map_poly_id[m]))
     layers_a = np.array(layers, dtype=str)
@@ -171,7 +172,7 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
     grid = PolygonGrid(polys, rings, cell_m=0.5)
     lanes = np.isin(layers_a, LANE_LAYERS)
     route = lanes & np.isin(ids_a, scene.route_lane_ids.astype(str))
-    cl = _to_local(scene.centerline[:, :2], origin)
+    cl = to_local_xy(scene.centerline[:, :2], origin)
     try:
         centerline = Polyline(cl)
     except ValueError as e:
@@ -197,29 +198,7 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
                        drivable=np.isin(layers_a, DRIVABLE_LAYERS), lanes=lanes, route_lanes=route,
                        intersections=layers_a == "INTERSECTION", centerline=centerline, world_from_local=origin,
                        ego_history=ego_history)
-
-    from pipeline.pdm import reference as _reference  # local import: reference scores with the scorer
-    from pipeline.pdm.score import evaluate_states
-
-    if reference_poses is not None:
-        if reference_times_s is None or len(reference_times_s) != len(reference_poses):
-            raise ValueError(f"{source}: reference_times_s must be given with reference_poses, same length")
-        rp = np.asarray(reference_poses, np.float64)
-        local = np.concatenate([_to_local(rp[:, :2], origin), (rp[:, 2] - origin[2])[:, None]], axis=1)
-        poses = np.concatenate([np.zeros((1, 3)), local], axis=0)[None]
-        times = np.concatenate([[0.0], np.asarray(reference_times_s, np.float64)])
-        ref_xyh = resample_poses(poses, times, SIM_TIMES_S)
-        ref_states = simulate(ref_xyh, init, ego)
-        src = "given"
-        ev = evaluate_states(ctx, ref_states)
-    else:
-        ref_states, ev = _reference.plan_reference(ctx)
-        src = "pdm_closed_style"
-    masked = float(ev["progress_raw_m"][0] * ev["multiplier"][0])
-    info = ReferenceInfo(states=ref_states, source=src, raw_progress_m=float(ev["progress_raw_m"][0]),
-                         masked_progress_m=masked, labels={k: float(v[0]) for k, v in ev.items()
-                                                           if isinstance(v, np.ndarray) and v.shape == (1,)})
-    return dataclasses.replace(ctx, reference=info)
+    return ctx
 
 
-__all__ = ["SceneContext", "ReferenceInfo", "build_context", "Mode"]
+__all__ = ["SceneContext", "ReferenceInfo", "prepare_context", "Mode"]

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from pipeline.pdm.evaluate import aggregate, evaluate_states
 from pipeline.pdm.metrics import Polyline
 from pipeline.pdm.simulate import SIM_DT_S, SIM_STEPS, simulate
 
@@ -116,13 +117,11 @@ def proposal_poses(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE) -> n
 def plan_reference(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE) -> tuple[np.ndarray, dict]:
     """Simulated states (1, 41, 11) of the best-scoring proposal, and its per-candidate evaluation (each entry with
     a leading axis of 1), so the caller need not evaluate the reference again (evaluations are per candidate)."""
-    from pipeline.pdm.score import _aggregate, evaluate_states
-
     poses = proposal_poses(ctx, params)
     states = simulate(poses, ctx.init_state, ctx.ego)
     ev = evaluate_states(ctx, states)
     masked = ev["progress_raw_m"] * ev["multiplier"]
-    pdms = _aggregate(ctx, ev, float(masked.max()))["pdms"]  # EP normalised within the proposal batch
+    pdms = aggregate(ctx, ev, float(masked.max()))["pdms"]  # EP normalised within the proposal batch
     best = int(np.argmax(pdms))
     k = states.shape[0]
     ev_best = {key: (v[best:best + 1] if isinstance(v, np.ndarray) and v.shape[:1] == (k,) else v)

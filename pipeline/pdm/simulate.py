@@ -22,7 +22,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from pipeline.types import EgoSpec, PACIFICA
+from dawam_core.se2 import wrap_angle
+from pipeline.types import PACIFICA, EgoSpec
 
 SIM_DT_S = 0.1
 SIM_STEPS = 40  # 41 states incl. t0
@@ -103,7 +104,7 @@ def fit_profiles(poses_xyh: np.ndarray, dt: float = SIM_DT_S, params: TrackerPar
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Speed and curvature profiles (K, N-1) from reference poses (K, N, 3), as NAVSIM's batch LQR utils."""
     d = np.diff(poses_xyh, axis=1)
-    dth = (d[..., 2] + np.pi) % (2 * np.pi) - np.pi
+    dth = wrap_angle(d[..., 2])
     h = poses_xyh[:, :-1, 2]
     proj = np.cos(h) * d[..., 0] + np.sin(h) * d[..., 1]  # (K, M): displacement along the step's start heading
     m = proj.shape[1]
@@ -207,7 +208,7 @@ def simulate(ref_xyh: np.ndarray, init: np.ndarray, ego: EgoSpec = PACIFICA, dt:
         # Lateral LQR: error state at the reference pose of the *current* index.
         dx, dy = x - ref_xyh[:, k, 0], y - ref_xyh[:, k, 1]
         e_lat = -dx * sr_all[:, k] + dy * cr_all[:, k]
-        e_head = (th - ref_xyh[:, k, 2] + np.pi) % (2 * np.pi) - np.pi
+        e_head = wrap_angle(th - ref_xyh[:, k, 2])
         al = a_cmd * dt  # linearisation speeds v_j = v + al * j
         p_ = dt * (hzn * v + al * s1)  # sum_j v_j dt
         sq = dt * dt * (hzn * v * v + 2 * v * al * s1 + al * al * s2)  # sum_j (v_j dt)^2
@@ -220,7 +221,7 @@ def simulate(ref_xyh: np.ndarray, init: np.ndarray, ego: EgoSpec = PACIFICA, dt:
         g0 = -dt * dt * (v * v * ks[:, 2] + v * al * ks[:, 3] + al * al * ks[:, 4])
         z0 = e_lat + p_ * e_head + r_ * dl + g0
         z1 = e_head + q_ * dl + g1
-        z1 = (z1 + np.pi) % (2 * np.pi) - np.pi  # NAVSIM wraps with arctan2(sin, cos): same value up to rounding
+        z1 = wrap_angle(z1)  # NAVSIM wraps with arctan2(sin, cos): same value up to rounding
         # z2 = steer angle, already within +-pi/3: its wrap is the identity.
         steer_rate_cmd = -(b0 * q0 * z0 + b1 * q1 * z1 + b2 * q2 * dl) / (b0 * q0 * b0 + b1 * q1 * b1 + b2 * q2 * b2
                                                                         + params.r_lat)
@@ -232,7 +233,7 @@ def simulate(ref_xyh: np.ndarray, init: np.ndarray, ego: EgoSpec = PACIFICA, dt:
         d_rate = (d_filt - dl) / dt
         x_new = x + v * cos_th * dt
         y_new = y + v * sin_th * dt
-        th_new = (th + v * tan_dl / wb * dt + np.pi) % (2 * np.pi) - np.pi
+        th_new = wrap_angle(th + v * tan_dl / wb * dt)
         v_new = v + a_new * dt
         dl_new = np.clip(dl + d_rate * dt, -params.max_steer_rad, params.max_steer_rad)
         tan_dl = np.tan(dl_new)

@@ -8,8 +8,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.synth.maps import SynthMap, resample_polyline
-from pipeline.synth.traffic import DS_M, Kind, Path, Traffic, lane_path, path_from_xy, route_from
+from pipeline.sources.synth.maps import SynthMap, resample_polyline
+from pipeline.sources.synth.traffic import DS_M, Kind, Path, Traffic, lane_path, path_from_xy, route_from
 from pipeline.types import DrivingCommand
 
 

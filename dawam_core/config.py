@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import os
-import sys
-import tomllib
+import math
 import types
 import typing
 from pathlib import Path
 from typing import Any, TypeVar, get_args, get_origin
+
+import tomllib
 
 T = TypeVar("T")
 
@@ -82,9 +82,12 @@ def _coerce(value: Any, tp: Any, key: str) -> Any:
         if isinstance(value, bool):
             raise ConfigError(f"{key}: expected a number, got {value!r}")
         try:
-            return float(value)
+            out = float(value)
         except (TypeError, ValueError):
             raise ConfigError(f"{key}: expected a number, got {value!r}") from None
+        if not math.isfinite(out):  # nan/inf would silently poison every computation downstream
+            raise ConfigError(f"{key}: expected a finite number, got {value!r}")
+        return out
     if tp is str:
         if not isinstance(value, str):
             raise ConfigError(f"{key}: expected a string, got {value!r}")
@@ -153,16 +156,7 @@ def load_config(cls: type[T], path: str | Path | None = None, overrides: dict[st
                 table: str | None = None) -> T:
     """TOML file (optional) then overrides (None values ignored) → validated frozen config."""
     data: dict[str, Any] = load_toml(path, table) if path else {}
-    for k, v in (overrides or {}).items():
-        if v is None:
-            continue
-        if "." in k:  # nested override a.b=c
-            head, rest = k.split(".", 1)
-            data.setdefault(head, {})
-            sub = data[head]
-            sub[rest] = v
-        else:
-            data[k] = v
+    data = merge(data, nest({k: v for k, v in (overrides or {}).items() if v is not None}))
     try:
         return from_dict(cls, data)
     except ConfigError as e:
@@ -203,25 +197,39 @@ def field_help(text: str, **kw: Any) -> Any:
     return dataclasses.field(metadata={"help": text}, **kw)
 
 
-class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
-    """Shows ``(default: X)`` only where the flag itself has a default (config flags state theirs in the help)."""
+def merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
+    """Nested dict ``over`` laid on ``base`` (tables merge key by key, other values replace)."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
 
-    def _get_help_string(self, action: argparse.Action) -> str:
-        if action.default is None or action.default is argparse.SUPPRESS or action.default is False:
-            return action.help or ""
-        return super()._get_help_string(action)
+
+def nest(flat: dict[str, Any], sep: str = ".") -> dict[str, Any]:
+    """``{"a.b": 1}`` → ``{"a": {"b": 1}}``: the one override syntax (dotted keys) every entry point uses."""
+    out: dict[str, Any] = {}
+    for key, value in flat.items():
+        node = out
+        parts = key.strip().split(sep)
+        for part in parts[:-1]:
+            nxt = node.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"{key}: {part!r} is a value, not a table")
+            node = nxt
+        node[parts[-1]] = value
+    return out
 
 
-def run_command(prog: str, args: argparse.Namespace) -> int:
-    """Run a parsed subcommand (``args.func``): user errors become one line on stderr and exit code 2 (the traceback
-    with ``DAWAM_DEBUG=1``); Ctrl-C exits 130 with a resume hint."""
-    try:
-        return int(args.func(args) or 0)
-    except (ConfigError, FileNotFoundError, ValueError, RuntimeError) as e:
-        if os.environ.get("DAWAM_DEBUG"):
-            raise
-        print(f"{prog} {args.command}: error: {e} (set DAWAM_DEBUG=1 for the traceback)", file=sys.stderr)
-        return 2
-    except KeyboardInterrupt:
-        print(f"{prog} {args.command}: interrupted (rerun the same command to resume)", file=sys.stderr)
-        return 130
+def parse_set(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` strings (dotted keys) → nested dict; values parse as TOML (numbers, booleans, lists, quoted
+    strings), anything else stays a string."""
+    flat: dict[str, Any] = {}
+    for item in items:
+        key, eq, raw = item.partition("=")
+        if not eq or not key.strip():
+            raise ConfigError(f"--set {item!r}: expected KEY=VALUE (e.g. optim.lr=1e-3)")
+        try:
+            flat[key.strip()] = tomllib.loads(f"v = {raw}")["v"]
+        except tomllib.TOMLDecodeError:
+            flat[key.strip()] = raw
+    return nest(flat)

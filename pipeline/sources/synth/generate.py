@@ -11,10 +11,11 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.config import field_help
+from dawam_core.config import field_help
+from dawam_core.se2 import wrap_angle
 from pipeline.geometry import polyline_arclength
-from pipeline.synth.expert import Expert, ExpertPlan, initial_path
-from pipeline.synth.maps import (
+from pipeline.sources.synth.expert import Expert, ExpertPlan, initial_path
+from pipeline.sources.synth.maps import (
     SynthMap,
     build_curve_map,
     build_intersection_map,
@@ -22,7 +23,7 @@ from pipeline.synth.maps import (
     to_map_data,
     transform_xy,
 )
-from pipeline.synth.traffic import Entity, Kind, Path, PedState, Traffic, lane_path, path_from_xy, route_from
+from pipeline.sources.synth.traffic import Entity, Kind, Path, PedState, Traffic, lane_path, path_from_xy, route_from
 from pipeline.types import PACIFICA, AgentCol, AgentFrames, DrivingCommand, LogSegment
 
 SCENARIOS: tuple[str, ...] = ("straight", "lane_change", "curve", "turn_left", "turn_right", "junction_straight",
@@ -352,7 +353,7 @@ def simulate(seed: int, index: int, cfg: SynthConfig) -> tuple[LogSegment, dict]
     state = state.copy()
     cw, sw = np.cos(world_from_local[2]), np.sin(world_from_local[2])
     state[:, AgentCol.CX:AgentCol.CY + 1] = transform_xy(state[:, AgentCol.CX:AgentCol.CY + 1], world_from_local)
-    state[:, AgentCol.YAW] = _wrap(state[:, AgentCol.YAW] + world_from_local[2])
+    state[:, AgentCol.YAW] = wrap_angle(state[:, AgentCol.YAW] + world_from_local[2])
     vx, vy = state[:, AgentCol.VX].copy(), state[:, AgentCol.VY].copy()
     state[:, AgentCol.VX], state[:, AgentCol.VY] = cw * vx - sw * vy, sw * vx + cw * vy
     all_idx = np.concatenate(ids) if ids else np.zeros(0, np.int64)
@@ -363,7 +364,7 @@ def simulate(seed: int, index: int, cfg: SynthConfig) -> tuple[LogSegment, dict]
     log = LogSegment(
         log_id=f"synth_{seed}_{index:04d}", dataset="synthetic", pose_time_ns=t_ns.copy(),
         ego_xyz_m=np.column_stack([ego_xy_w, np.zeros(n_frames)]),
-        ego_yaw_rad=_wrap(ego_xyyaw[:, 2] + world_from_local[2]), agents=agents,
+        ego_yaw_rad=wrap_angle(ego_xyyaw[:, 2] + world_from_local[2]), agents=agents,
         map=to_map_data(sm, world_from_local), command_time_ns=t_ns.copy(), command=cmds,
         map_name=f"synth_{scenario}", time_epoch="synthetic", license="CC0-1.0",
         source=f"dawam synth seed={seed} index={index} scenario={scenario}")
@@ -371,9 +372,6 @@ def simulate(seed: int, index: int, cfg: SynthConfig) -> tuple[LogSegment, dict]
             "commands": {c.name: int(np.sum(cmds == c)) for c in DrivingCommand}}
     return log, info
 
-
-def _wrap(a: np.ndarray) -> np.ndarray:
-    return (a + np.pi) % (2 * np.pi) - np.pi
 
 
 def generate_log(seed: int, index: int, cfg: SynthConfig) -> LogSegment:

@@ -6,9 +6,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from pipeline.common import eprint, sha256_file, write_manifest
-from pipeline.config import field_help, manifest_config
-from pipeline.parallel import collect, map_units
+from dawam_core.config import field_help, manifest_config
+from dawam_core.console import eprint
+from dawam_core.io import sha256_file
+from dawam_core.manifest import write_manifest
+from pipeline.stages.parallel import collect, map_units
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,8 +64,8 @@ def _hash_dir(d: Path) -> dict[str, str]:
 
 
 def _import_one(unit: _Unit) -> dict[str, Any]:
-    from pipeline.av2 import CommandRule, import_av2_log
-    from pipeline.logio import write_log
+    from pipeline.log import write_log
+    from pipeline.sources.av2 import CommandRule, import_av2_log
 
     cfg = unit.cfg
     out = unit.out_dir / f"av2_{unit.log_dir.name}.mcap"

@@ -20,10 +20,11 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 
-from pipeline.bev import EXPERT_BGR, FAILURE_BGR, HIGHLIGHT_BGR, Trajectory, default_view, render_bev
-from pipeline.common import atomic_write_bytes, atomic_write_json, atomic_write_text, eprint, progress
-from pipeline.config import field_help
-from pipeline.mine import FAILURE_NAMES, NegativeTable
+from dawam_core.config import field_help
+from dawam_core.console import eprint, progress
+from dawam_core.io import atomic_write_bytes, atomic_write_json, atomic_write_text
+from pipeline.mining import FAILURE_NAMES, NegativeTable
+from pipeline.render.bev import EXPERT_BGR, FAILURE_BGR, HIGHLIGHT_BGR, Trajectory, default_view, render_bev
 from pipeline.types import LOG_DT_S, STATIC_TYPES, Scene, SceneAgentCol
 
 TABLE_COLUMNS = ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS")
@@ -58,7 +59,7 @@ class _Scenes:
     """Scene lookup by id in the shard directory recorded in the negatives manifest."""
 
     def __init__(self, table: NegativeTable):
-        from pipeline.shard import SceneDataset
+        from pipeline.formats.shard import SceneDataset
 
         shard_dir = table.manifest.get("shard_dir")
         if not shard_dir or not Path(shard_dir).exists():
@@ -237,7 +238,7 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray])
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
     from mcap_protobuf.writer import Writer
 
-    from pipeline.common import atomic_path
+    from dawam_core.io import atomic_path
 
     t0 = int(scene.obs.t0_ns)
 

@@ -1,7 +1,4 @@
-"""Synthetic driving logs (the embedded default dataset): procedural maps, IDM traffic, an expert ego, a camera.
-
-``run_synth`` is the ``dawam-pipeline synth`` stage: one MCAP per log, resumable, deterministic from the seed.
-"""
+"""``dawam-pipeline synth``: deterministic synthetic logs (MCAP, layout v1), one unit per log."""
 
 from __future__ import annotations
 
@@ -9,9 +6,7 @@ from functools import partial
 from pathlib import Path
 from typing import Any
 
-from pipeline.synth.generate import SCENARIOS, SynthConfig, generate_log, scenario_for, simulate
-
-__all__ = ["SCENARIOS", "SynthConfig", "generate_log", "run_synth", "scenario_for", "simulate", "log_name"]
+from pipeline.sources.synth import SynthConfig, generate_log, scenario_for
 
 
 def log_name(seed: int, index: int) -> str:
@@ -19,8 +14,8 @@ def log_name(seed: int, index: int) -> str:
 
 
 def _write_one(index: int, *, out_dir: str, seed: int, cfg: SynthConfig) -> dict[str, Any]:
-    from pipeline.common import sha256_file
-    from pipeline.logio import write_log
+    from dawam_core.io import sha256_file
+    from pipeline.log import write_log
 
     path = Path(out_dir) / log_name(seed, index)
     if path.exists():  # written atomically, so an existing file is complete
@@ -37,9 +32,10 @@ def run_synth(out_dir: Path, num_logs: int, seed: int, cfg: SynthConfig, workers
     Logs already present are skipped (resume); a log that fails is reported in the manifest and the others proceed.
     Returns the manifest's counts.
     """
-    from pipeline.common import eprint, write_manifest
-    from pipeline.config import to_dict
-    from pipeline.parallel import collect, map_units
+    from dawam_core.config import to_dict
+    from dawam_core.console import eprint
+    from dawam_core.manifest import write_manifest
+    from pipeline.stages.parallel import collect, map_units
 
     if num_logs < 0:
         raise ValueError(f"num_logs must be >= 0, got {num_logs}")

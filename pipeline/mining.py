@@ -44,10 +44,12 @@ from typing import Any, Final, Literal
 
 import numpy as np
 
-from pipeline.common import atomic_path, atomic_write_json, eprint, read_manifest, sha256_file, write_manifest
-from pipeline.config import field_help, manifest_config, to_dict
-from pipeline.parallel import collect, map_units
-from pipeline.shard import iter_shard, list_shards
+from dawam_core.config import field_help, manifest_config, to_dict
+from dawam_core.console import eprint
+from dawam_core.io import atomic_path, atomic_write_json, sha256_file
+from dawam_core.manifest import read_manifest, write_manifest
+from pipeline.formats.shard import iter_shard, list_shards
+from pipeline.stages.parallel import collect, map_units
 from pipeline.types import FUTURE_POSES, LOG_DT_S, Scene
 
 MINE_FORMAT_VERSION: Final[int] = 1

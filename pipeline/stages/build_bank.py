@@ -9,9 +9,11 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.common import eprint, progress, read_manifest, sha256_file, write_manifest
-from pipeline.config import field_help, to_dict
-from pipeline.shard import SceneDataset, list_shards
+from dawam_core.config import field_help, to_dict
+from dawam_core.console import eprint, progress
+from dawam_core.io import sha256_file
+from dawam_core.manifest import read_manifest, write_manifest
+from pipeline.formats.shard import SceneDataset, list_shards
 from pipeline.types import EgoStatusCol
 
 

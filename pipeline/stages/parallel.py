@@ -13,7 +13,7 @@ from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
 from typing import Any, Generic, Literal, TypeVar
 
-from pipeline.common import progress
+from dawam_core.console import eprint, progress
 
 T = TypeVar("T")
 R = TypeVar("R")
@@ -39,6 +39,32 @@ def _run_one(fn: Callable[[T], R], index: int, item: T) -> UnitResult[R]:
         return UnitResult(index=index, ok=False, error=f"{type(e).__name__}: {e}", trace=traceback.format_exc())
 
 
+def _die_with_parent(parent_pid: int) -> None:
+    """Pool-worker initializer: ask Linux to SIGKILL this worker when its parent dies (``prctl(PR_SET_PDEATHSIG)``),
+    so a killed ``dawam-pipeline`` never leaves ``--workers`` processes running; elsewhere a watcher thread exits the
+    worker once the parent is gone."""
+    import signal
+
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL(None, use_errno=True)
+        if libc.prctl(1, signal.SIGKILL, 0, 0, 0) != 0:  # 1 = PR_SET_PDEATHSIG
+            raise OSError(ctypes.get_errno(), "prctl failed")
+    except (OSError, AttributeError):
+        import threading
+        import time
+
+        def watch() -> None:
+            while os.getppid() == parent_pid:
+                time.sleep(1.0)
+            os._exit(1)
+
+        threading.Thread(target=watch, daemon=True).start()
+    if os.getppid() != parent_pid:  # the parent died before the death signal was armed
+        os._exit(1)
+
+
 def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, backend: Backend | None = None,
               desc: str = "", unit: str = "unit") -> list[UnitResult[R]]:
     """Apply ``fn`` to every item; ``workers=0`` (or 1) runs inline, which is what tests and debugging use.
@@ -56,7 +82,9 @@ def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, bac
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx) as ex:
+        ex = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=_die_with_parent,
+                                 initargs=(os.getpid(),))
+        try:
             futs = {ex.submit(_run_one, fn, i, item): i for i, item in enumerate(items)}
             for fut in progress(as_completed(futs), total=n, desc=desc, unit=unit):
                 i = futs[fut]
@@ -64,11 +92,17 @@ def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, bac
                     results[i] = fut.result()
                 except Exception as e:  # noqa: BLE001 - a crashed worker process
                     results[i] = UnitResult(index=i, ok=False, error=f"worker crashed: {e}")
+        except BaseException:  # Ctrl-C or an error in the parent: stop the workers now, not after the queue drains
+            ex.shutdown(wait=False, cancel_futures=True)
+            for proc in list(getattr(ex, "_processes", {}).values()):
+                proc.terminate()
+            raise
+        ex.shutdown(wait=True)
     elif backend == "ray":
         try:
             import ray
         except ImportError:
-            raise RuntimeError("--backend ray needs the 'ray' extra: pip install 'dawam[ray]'") from None
+            raise RuntimeError("--backend ray needs the 'ray' extra: pip install -e '.[ray]' in the checkout") from None
         if not ray.is_initialized():
             if os.environ.get("RAY_ADDRESS"):  # an existing cluster: it decides the resources
                 ray.init(log_to_driver=False)
@@ -97,8 +131,6 @@ def collect(results: Sequence[UnitResult[Any]], names: Sequence[Any], stage: str
     A value that is a dict with ``"resumed": True`` counts as resumed (the flag is dropped from the value). Failures
     are reported on stderr as they are collected.
     """
-    from pipeline.common import eprint
-
     values, rejected, resumed = [], [], 0
     for r in results:
         if r.ok and r.value is not None:

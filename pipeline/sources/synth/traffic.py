@@ -19,7 +19,7 @@ from enum import IntEnum
 
 import numpy as np
 
-from pipeline.synth.maps import SynthMap, offset_polyline, resample_polyline
+from pipeline.sources.synth.maps import SynthMap, offset_polyline, resample_polyline
 from pipeline.types import DrivingCommand
 
 DS_M = 0.5  # path station spacing

@@ -5,7 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-from pipeline.common import read_manifest
+from dawam_core.manifest import read_manifest
 
 
 def _fmt_bytes(n: float) -> str:
