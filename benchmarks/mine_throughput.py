@@ -41,8 +41,9 @@ from bank.retrieval import Retriever  # noqa: E402
 from bank.schema import SourceKind  # noqa: E402
 from dawam_core.manifest import write_manifest
 from pipeline.formats.shard import iter_shard, list_shards, write_shard
-from pipeline.mining import MineConfig, run_mine
+from pipeline.mining import MineConfig
 from pipeline.scenes import cut_scenes  # noqa: E402
+from pipeline.stages.mine import run_mine
 
 TIMES: dict[str, float] = defaultdict(float)
 

@@ -71,7 +71,7 @@ class PlanningDataset(torch.utils.data.Dataset):
 
     def _negative_table(self) -> Any:
         if self._negatives is None and self.paths.negatives is not None:
-            from pipeline.mining import NegativeTable
+            from pipeline.formats.negatives import NegativeTable
 
             self._negatives = NegativeTable(self.paths.negatives)
         return self._negatives
@@ -81,8 +81,7 @@ class PlanningDataset(torch.utils.data.Dataset):
         table = self._label_table()
         if table is not None and scene_id in table:
             return select_columns(table.vocab_labels(scene_id), table.columns, self.columns, scene_id)
-        from pipeline.pdm import LabelCol
-        from pipeline.pdm import label_scenes
+        from pipeline.pdm import LabelCol, label_scenes
 
         vocab, _ = label_scenes([self.scenes[i]], self.vocab.astype(np.float64), self.label_mode)
         return select_columns(vocab[0], [c.name for c in LabelCol], self.columns, scene_id)

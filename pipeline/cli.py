@@ -100,7 +100,8 @@ def _cmd_build_bank(args: argparse.Namespace) -> int:
 
 
 def _cmd_mine(args: argparse.Namespace) -> int:
-    from pipeline.mining import MineConfig, run_mine
+    from pipeline.mining import MineConfig
+    from pipeline.stages.mine import run_mine
 
     cfg = _load(MineConfig, args, "mine")
     man = run_mine(args.shards, args.bank, args.out, cfg)

@@ -1,4 +1,4 @@
-"""``dawam-pipeline mine``: expert-proximate, safety-critical hard negatives (paper §3.4).
+"""Expert-proximate, safety-critical hard negatives (paper §3.4): the mining algorithm.
 
 For every scene: retrieve the bank trajectories within ``eps_geo`` of the expert (exact retrieval, ``bank.retrieval``;
 when more than ``max_retrieved`` qualify, by default they are taken evenly over the distance ranks, so that a dense
@@ -26,16 +26,11 @@ queue sorted by distance to the expert (so the first pick is the closest negativ
 the kept negatives are stored sorted by distance. The primary failure kind of a candidate is its most severe qualifying
 failure (collision, offroad, ttc, ddc, pdms_drop, in that order); ``first_failure_s`` is when that failure starts.
 
-Work unit = one shard. Outputs (under ``negatives/<split>/``): ``<stem>.npz`` (no pickle; arrays listed in
-:data:`NEG_ARRAYS`), then ``<stem>.done.json`` (the unit's completion record, written last). ``manifest.json``
-summarises the run (scenes with >= 1 negative, counts per failure kind, distance histogram) and records
-``shard_dir``/``bank_dir`` so ``inspect`` can find the scenes.
+The stage is :mod:`pipeline.stages.mine`; the file format :mod:`pipeline.formats.negatives`.
 """
 
 from __future__ import annotations
 
-import hashlib
-import json
 import os
 from dataclasses import dataclass
 from enum import IntEnum
@@ -44,15 +39,9 @@ from typing import Any, Final, Literal
 
 import numpy as np
 
-from dawam_core.config import field_help, manifest_config, to_dict
-from dawam_core.console import eprint
-from dawam_core.io import atomic_path, atomic_write_json, sha256_file
-from dawam_core.manifest import read_manifest, write_manifest
-from pipeline.formats.shard import iter_shard, list_shards
-from pipeline.stages.parallel import collect, map_units
+from dawam_core.config import field_help, to_dict
+from dawam_core.io import sha256_file
 from pipeline.types import FUTURE_POSES, LOG_DT_S, Scene
-
-MINE_FORMAT_VERSION: Final[int] = 1
 
 
 class FailureKind(IntEnum):
@@ -68,10 +57,10 @@ class FailureKind(IntEnum):
 FAILURE_NAMES: Final[tuple[str, ...]] = ("collision", "offroad", "ttc", "ddc", "pdms_drop")
 FACTOR_KIND: Final[dict[str, FailureKind]] = {"NC": FailureKind.COLLISION, "DAC": FailureKind.OFFROAD,
                                               "TTC": FailureKind.TTC, "DDC": FailureKind.DDC}
-# Labels attribute holding the first failing 0.1 s step of each factor kind (inf = none).
-_STEP_ATTR: Final[dict[FailureKind, str]] = {FailureKind.COLLISION: "collision_step", FailureKind.OFFROAD: "dac_step",
-                                             FailureKind.TTC: "ttc_step", FailureKind.DDC: "ddc_step"}
-_AGENT_ATTR: Final[dict[FailureKind, str]] = {FailureKind.COLLISION: "collision_agent", FailureKind.TTC: "ttc_agent"}
+# Labels field holding the first failing 0.1 s step of each factor kind (inf = none); the labeler reports no DDC
+# step, so DDC negatives carry none.
+_STEP_FIELD: Final[dict[FailureKind, str]] = {FailureKind.COLLISION: "collision_step", FailureKind.OFFROAD: "dac_step",
+                                              FailureKind.TTC: "ttc_step"}
 
 
 class PerturbCol(IntEnum):
@@ -83,28 +72,6 @@ class PerturbCol(IntEnum):
 
 
 IDENTITY_PERTURBATION: Final[tuple[float, float, float]] = (0.0, 1.0, 0.0)
-
-# Arrays of a negatives file (H = negatives of the shard, S = scenes of the shard, F = label columns).
-NEG_ARRAYS: Final[dict[str, str]] = {
-    "scene_row": "(H,) int32 row of the scene in the shard",
-    "poses": "(H, 8, 3) float32 rear-axle x, y, yaw at 0.5 .. 4.0 s, scene (t0 rear-axle) frame",
-    "labels": "(H, F) float32 PDM labels, columns = manifest 'columns' (LabelCol)",
-    "dist_m": "(H,) float32 distance to the expert (config 'distance')",
-    "failure": "(H,) str primary failure kind (FAILURE_NAMES)",
-    "failure_mask": "(H,) int8 bit 1 << FailureKind of every qualifying kind",
-    "first_failure_s": "(H,) float32 time after t0 when the primary failure starts (nan: pdms_drop / unknown)",
-    "agent_index": "(H,) int32 agent slot in scene.world involved in the failure (-1 none)",
-    "agent_id": "(H,) str track id of that agent ('' none)",
-    "source": "(H,) str 'bank' or 'perturbation'",
-    "bank_index": "(H,) int64 row in the bank (-1 for perturbations)",
-    "bank_kind": "(H,) int8 bank SourceKind of the entry (-1 for perturbations)",
-    "perturb_params": "(H, 3) float32 PerturbCol (identity 0, 1, 0 for bank entries)",
-    "scene_id": "(S,) str scene ids in shard order",
-    "scene_expert_labels": "(S, F) float32 the expert's labels in its scene",
-    "scene_bank_candidates": "(S,) int32 bank entries labelled per scene",
-    "scene_perturb_candidates": "(S,) int32 perturbed expert copies labelled per scene",
-}
-
 
 @dataclass(frozen=True, kw_only=True)
 class MineConfig:
@@ -220,10 +187,8 @@ def qualifying_failures(cand: np.ndarray, expert: np.ndarray, cfg: MineConfig, c
 def failure_steps(labels: Any, k: int) -> np.ndarray:
     """(K, len(FailureKind)) first failing 0.1 s step per kind (inf = none or unknown) from a labeler result."""
     steps = np.full((k, len(FailureKind)), np.inf)
-    for kind, attr in _STEP_ATTR.items():
-        v = getattr(labels, attr, None)
-        if v is not None:
-            steps[:, kind] = np.asarray(v, np.float64)[:k]
+    for kind, name in _STEP_FIELD.items():
+        steps[:, kind] = np.asarray(getattr(labels, name), np.float64)[:k]
     return steps
 
 
@@ -283,7 +248,7 @@ def scene_t0_ns(scene_ids: np.ndarray) -> np.ndarray:
 
 
 @dataclass
-class _BankHandle:
+class BankHandle:
     poses: np.ndarray  # (N, 8, 3) float32 memmap
     log_id: np.ndarray  # (N,) str
     scene_id: np.ndarray  # (N,) str
@@ -293,7 +258,7 @@ class _BankHandle:
     sha: str
 
 
-_BANKS: dict[tuple[str, str, str, int], _BankHandle] = {}  # per process: built once, reused for every shard
+_BANKS: dict[tuple[str, str, str, int], BankHandle] = {}  # per process: built once, reused for every shard
 
 
 def bank_sha(bank_dir: Path) -> str:
@@ -306,7 +271,7 @@ def bank_sha(bank_dir: Path) -> str:
     return sha256_file(p)
 
 
-def _bank(bank_dir: Path, distance: str) -> _BankHandle:
+def bank_handle(bank_dir: Path, distance: str) -> BankHandle:
     from bank.io import load_bank
     from bank.retrieval import Retriever
 
@@ -315,7 +280,7 @@ def _bank(bank_dir: Path, distance: str) -> _BankHandle:
     h = _BANKS.get(key)
     if h is None:
         b = load_bank(bank_dir)
-        h = _BankHandle(poses=b.poses, log_id=np.asarray(b.meta["log_id"]).astype(str),
+        h = BankHandle(poses=b.poses, log_id=np.asarray(b.meta["log_id"]).astype(str),
                         scene_id=np.asarray(b.meta["scene_id"]).astype(str),
                         t0_ns=scene_t0_ns(b.meta["scene_id"]), kind=np.asarray(b.meta["kind"], np.int8),
                         retriever=Retriever(b.poses, distance=distance), sha=sha)
@@ -381,12 +346,8 @@ def mine_scene(scene: Scene, bank_poses: np.ndarray, bank_idx: np.ndarray, bank_
     steps = failure_steps(labels, k)
     kind, step = primary_failure(qual, steps)
     sel = select_negatives(dist, kind, cands[:k], cfg.max_per_scene)
-    # agent involved in the primary failure (collision / TTC), where the labeler reports one
-    agent = np.full(k, -1, np.int64)
-    for fk, attr in _AGENT_ATTR.items():
-        v = getattr(labels, attr, None)
-        if v is not None:
-            agent = np.where(kind == fk, np.asarray(v, np.int64)[:k], agent)
+    # agent involved in the primary failure, where the labeler reports one (collisions)
+    agent = np.where(kind == FailureKind.COLLISION, np.asarray(labels.collision_agent, np.int64)[:k], -1)
     ag = agent[sel]
     tokens = np.asarray(scene.world.agent_tokens).astype(str)
     agent_id = np.array([tokens[a] if 0 <= a < len(tokens) else "" for a in ag.tolist()], dtype=str)
@@ -407,7 +368,7 @@ def mine_scene(scene: Scene, bank_poses: np.ndarray, bank_idx: np.ndarray, bank_
         perturb_params=params.astype(np.float32), expert_labels=expert_m, num_bank=nb, num_perturb=npt)
 
 
-def retrieve_for_scenes(scenes: list[Scene], bank: _BankHandle, cfg: MineConfig
+def retrieve_for_scenes(scenes: list[Scene], bank: BankHandle, cfg: MineConfig
                         ) -> list[tuple[np.ndarray, np.ndarray]]:
     """Per scene ``(dist (B,), bank idx (B,))``: entries with distance < eps_geo, exclusions removed, at most
     ``max_retrieved`` chosen by ``retrieval_order``, ascending by distance; one batched exact query for all scenes."""
@@ -441,237 +402,3 @@ def spread_ranks(n: int, m: int) -> np.ndarray:
     if m >= n:
         return np.arange(n)
     return np.unique(np.round(np.linspace(0.0, n - 1.0, m)).astype(np.int64))
-
-
-# ---------------------------------------------------------------------------------------------- stage
-
-
-def distance_edges(cfg: MineConfig, bins: int = 10) -> np.ndarray:
-    return np.linspace(0.0, cfg.eps_geo, bins + 1)
-
-
-@dataclass(frozen=True)
-class _Unit:
-    shard: Path
-    split: str
-    out_dir: Path
-    bank_dir: Path
-    cfg: MineConfig
-
-
-def _config_sha(cfg: MineConfig) -> str:
-    return hashlib.sha256(json.dumps(cfg.mining_dict(), sort_keys=True).encode()).hexdigest()
-
-
-def _mine_one(unit: _Unit) -> dict[str, Any]:
-    from pipeline.pdm import LabelCol
-
-    cfg = unit.cfg
-    stem = unit.shard.name.removesuffix(".tar")
-    base = unit.out_dir / "negatives" / unit.split
-    done = base / f"{stem}.done.json"
-    npz = base / f"{stem}.npz"
-    shard_sha = sha256_file(unit.shard)
-    bsha = bank_sha(unit.bank_dir)
-    csha = _config_sha(cfg)
-    if done.exists() and npz.exists() and not cfg.force:
-        rec = json.loads(done.read_text())
-        if rec.get("shard_sha256") == shard_sha and rec.get("bank_sha256") == bsha and rec.get("config_sha256") == csha:
-            return rec | {"resumed": True}
-    columns = [c.name for c in LabelCol]
-    bank = _bank(unit.bank_dir, cfg.distance)
-    scenes = list(iter_shard(unit.shard))
-    hits = retrieve_for_scenes(scenes, bank, cfg)
-    results = []
-    for s, (d, i) in zip(scenes, hits):
-        results.append(mine_scene(s, bank.poses[i], i, d, bank.kind[i], cfg, columns))
-    arrays = _pack(scenes, results, columns)
-    with atomic_path(npz) as tmp:
-        with open(tmp, "wb") as f:
-            np.savez(f, **arrays)
-    kinds = arrays["failure"]
-    per_scene = np.bincount(arrays["scene_row"], minlength=len(scenes)) if len(scenes) else np.zeros(0, np.int64)
-    rec = {
-        "format_version": MINE_FORMAT_VERSION, "shard": str(unit.shard), "shard_sha256": shard_sha,
-        "bank_sha256": bsha, "config_sha256": csha, "split": unit.split,
-        "neg_file": f"negatives/{unit.split}/{stem}.npz", "num_scenes": len(scenes),
-        "scene_ids": [s.obs.scene_id for s in scenes],
-        "counts": {
-            "negatives": int(len(kinds)), "scenes_with_negatives": int(np.count_nonzero(per_scene)),
-            "bank_candidates": int(sum(r.num_bank for r in results)),
-            "perturb_candidates": int(sum(r.num_perturb for r in results)),
-            "from_perturbation": int(np.count_nonzero(arrays["source"] == "perturbation")),
-            "per_kind": {n: int(np.count_nonzero(kinds == n)) for n in FAILURE_NAMES},
-        },
-        "distance_hist": np.histogram(arrays["dist_m"], bins=distance_edges(cfg))[0].tolist(),
-        "negatives_per_scene": per_scene.tolist(),
-    }
-    atomic_write_json(done, rec)
-    return rec
-
-
-def _pack(scenes: list[Scene], results: list[SceneNegatives], columns: list[str]) -> dict[str, np.ndarray]:
-    f = len(columns)
-    rows = [np.full(len(r.dist_m), si, np.int32) for si, r in enumerate(results)]
-
-    def cat(name: str, empty: np.ndarray) -> np.ndarray:
-        parts = [getattr(r, name) for r in results if len(r.dist_m)]
-        return np.concatenate(parts, 0) if parts else empty
-
-    kinds = cat("kind", np.zeros(0, np.int8))
-    bank_index = cat("bank_index", np.zeros(0, np.int64))
-    out = {
-        "scene_row": np.concatenate(rows) if rows else np.zeros(0, np.int32),
-        "poses": cat("poses", np.zeros((0, FUTURE_POSES, 3), np.float32)),
-        "labels": cat("labels", np.zeros((0, f), np.float32)),
-        "dist_m": cat("dist_m", np.zeros(0, np.float32)),
-        "failure": np.array([FAILURE_NAMES[k] for k in kinds.tolist()], dtype="<U16"),
-        "failure_mask": cat("failure_mask", np.zeros(0, np.int8)),
-        "first_failure_s": cat("first_failure_s", np.zeros(0, np.float32)),
-        "agent_index": cat("agent_index", np.zeros(0, np.int32)),
-        "agent_id": cat("agent_id", np.zeros(0, "<U1")).astype(str),
-        "source": np.where(bank_index >= 0, "bank", "perturbation").astype("<U12"),
-        "bank_index": bank_index,
-        "bank_kind": cat("bank_kind", np.zeros(0, np.int8)),
-        "perturb_params": cat("perturb_params", np.zeros((0, 3), np.float32)),
-        "scene_id": np.array([s.obs.scene_id for s in scenes], dtype=str) if scenes else np.zeros(0, "<U1"),
-        "scene_expert_labels": (np.stack([r.expert_labels for r in results]) if results
-                                else np.zeros((0, f), np.float32)).astype(np.float32),
-        "scene_bank_candidates": np.array([r.num_bank for r in results], np.int32),
-        "scene_perturb_candidates": np.array([r.num_perturb for r in results], np.int32),
-    }
-    out["columns"] = np.array(columns, dtype=str)
-    return out
-
-
-def run_mine(shard_dir: str | Path, bank_dir: str | Path, out_dir: str | Path, cfg: MineConfig) -> dict[str, Any]:
-    """Mine every shard of ``shard_dir`` against the bank; resumable (done shards are skipped), deterministic."""
-    from pipeline.pdm import LabelCol
-
-    shard_dir, bank_dir, out_dir = Path(shard_dir), Path(bank_dir), Path(out_dir)
-    bsha = bank_sha(bank_dir)  # validate before starting workers
-    shards = list_shards(shard_dir, cfg.split or None)
-    if not shards:
-        raise FileNotFoundError(f"{shard_dir}: no shards" + (f" of split {cfg.split!r}" if cfg.split else ""))
-    units = [_Unit(s.path, s.split, out_dir, bank_dir, cfg) for s in shards]
-    results = map_units(_mine_one, units, workers=cfg.workers, backend=cfg.backend or None, desc="mine",
-                        unit="shard")
-    entries, rejected, resumed = collect(results, [u.shard for u in units], "mine")
-    n_scenes = sum(e["num_scenes"] for e in entries)
-    per_kind = {n: sum(e["counts"]["per_kind"][n] for e in entries) for n in FAILURE_NAMES}
-    n_neg = sum(e["counts"]["negatives"] for e in entries)
-    with_neg = sum(e["counts"]["scenes_with_negatives"] for e in entries)
-    hist = np.sum([e["distance_hist"] for e in entries], axis=0).tolist() if entries else []
-    per_scene = np.concatenate([np.asarray(e["negatives_per_scene"], np.int64) for e in entries]) if entries \
-        else np.zeros(0, np.int64)
-    counts = {
-        "shards": len(shards), "shards_mined": len(entries), "scenes": n_scenes,
-        "scenes_with_negatives": with_neg, "negatives": n_neg,
-        "bank_candidates": sum(e["counts"]["bank_candidates"] for e in entries),
-        "perturb_candidates": sum(e["counts"]["perturb_candidates"] for e in entries),
-        "from_perturbation": sum(e["counts"]["from_perturbation"] for e in entries),
-        "per_kind": per_kind,
-    }
-    write_manifest(
-        out_dir, stage="mine", config=manifest_config(cfg),
-        inputs={str(bank_dir / "bank.json"): bsha} | {e["shard"]: e["shard_sha256"] for e in entries},
-        counts=counts, rejected=rejected,
-        extra={"mine_format_version": MINE_FORMAT_VERSION, "columns": [c.name for c in LabelCol],
-               "arrays": NEG_ARRAYS, "failure_kinds": list(FAILURE_NAMES),
-               "shard_dir": str(shard_dir.resolve()), "bank_dir": str(bank_dir.resolve()),
-               "distance_histogram": {"edges_m": distance_edges(cfg).tolist(), "counts": hist},
-               "negatives_per_scene_histogram": np.bincount(per_scene, minlength=cfg.max_per_scene + 1).tolist(),
-               "fraction_scenes_with_negatives": (with_neg / n_scenes) if n_scenes else None,
-               "shards": entries},
-    )
-    mix = ", ".join(f"{n} {c}" for n, c in per_kind.items() if c)
-    eprint(f"mine: {n_neg} negatives in {with_neg}/{n_scenes} scenes "
-           f"({100.0 * with_neg / max(n_scenes, 1):.0f}%) from {len(entries)}/{len(shards)} shards "
-           f"({resumed} already done){'; ' + mix if mix else ''} -> {out_dir}")
-    return read_manifest(out_dir)
-
-
-# ---------------------------------------------------------------------------------------------- reading
-
-
-class NegativeTable:
-    """Random access to mined negatives by scene id (for the trainer's DataLoader).
-
-    The manifest is read at construction; each shard's ``.npz`` is loaded on first use *in the current process*
-    (nothing opened crosses a ``fork``), and its arrays are kept (they are small: <= max_per_scene rows per scene).
-    """
-
-    def __init__(self, neg_dir: str | Path):
-        self.neg_dir = Path(neg_dir)
-        man = read_manifest(self.neg_dir)
-        if man.get("stage") != "mine":
-            raise ValueError(f"{self.neg_dir}: manifest stage is {man.get('stage')!r}, expected 'mine'")
-        self.columns: list[str] = list(man["columns"])
-        self.manifest = man
-        self._files: list[Path] = []
-        self._by_scene: dict[str, tuple[int, int]] = {}
-        for si, e in enumerate(man["shards"]):
-            self._files.append(self.neg_dir / e["neg_file"])
-            for r, sid in enumerate(e["scene_ids"]):
-                self._by_scene[sid] = (si, r)
-        self._cache: dict[int, dict[str, np.ndarray]] = {}
-        self._pid = os.getpid()
-
-    def __len__(self) -> int:
-        return len(self._by_scene)
-
-    def __contains__(self, scene_id: str) -> bool:
-        return scene_id in self._by_scene
-
-    @property
-    def scene_ids(self) -> list[str]:
-        return list(self._by_scene)
-
-    def __getstate__(self) -> dict[str, Any]:
-        state = self.__dict__.copy()
-        state["_cache"] = {}
-        return state
-
-    def _shard(self, si: int) -> dict[str, np.ndarray]:
-        if os.getpid() != self._pid:
-            self._cache, self._pid = {}, os.getpid()
-        arr = self._cache.get(si)
-        if arr is None:
-            path = self._files[si]
-            try:
-                with np.load(path, allow_pickle=False) as z:
-                    arr = {k: z[k] for k in z.files}
-            except FileNotFoundError:
-                raise FileNotFoundError(f"{path}: negatives file listed in the manifest is missing") from None
-            except Exception as e:  # noqa: BLE001 - name the file on any corruption
-                raise ValueError(f"{path}: unreadable negatives file ({type(e).__name__}: {e})") from None
-            missing = [k for k in NEG_ARRAYS if k not in arr]
-            if missing:
-                raise ValueError(f"{path}: missing arrays {missing}")
-            rows = arr["scene_row"]
-            arr["_bounds"] = np.searchsorted(rows, np.arange(len(arr["scene_id"]) + 1))
-            self._cache[si] = arr
-        return arr
-
-    def record(self, scene_id: str) -> dict[str, np.ndarray]:
-        """Every per-negative array of one scene, plus ``expert_labels`` and candidate counts."""
-        if scene_id not in self._by_scene:
-            raise KeyError(f"{self.neg_dir}: scene {scene_id!r} was not mined")
-        si, r = self._by_scene[scene_id]
-        arr = self._shard(si)
-        a, b = int(arr["_bounds"][r]), int(arr["_bounds"][r + 1])
-        out = {k: arr[k][a:b] for k in NEG_ARRAYS if not k.startswith("scene_")}
-        out["expert_labels"] = arr["scene_expert_labels"][r]
-        out["bank_candidates"] = arr["scene_bank_candidates"][r]
-        out["perturb_candidates"] = arr["scene_perturb_candidates"][r]
-        return out
-
-    def get(self, scene_id: str) -> tuple[np.ndarray, np.ndarray, list[str]]:
-        """``(poses (H, 8, 3) float32, labels (H, F) float32, columns)``; H = 0 when the scene has no negative.
-
-        Raises:
-            KeyError: the scene was not part of the mined shards.
-        """
-        rec = self.record(scene_id)
-        return (np.ascontiguousarray(rec["poses"], np.float32), np.ascontiguousarray(rec["labels"], np.float32),
-                self.columns)

@@ -9,10 +9,12 @@ import cv2
 import numpy as np
 import pytest
 
-from pipeline.mining import MineConfig, NegativeTable, run_mine
+from pipeline.formats.negatives import NegativeTable
+from pipeline.mining import MineConfig
 from pipeline.render.bev import EXPERT_BGR, FAILURE_BGR, Trajectory, default_view, ego_box_xy, render_bev
 from pipeline.scenes import cut_scenes
 from pipeline.stages.inspect import InspectConfig, run_inspect, summarise
+from pipeline.stages.mine import run_mine
 from tests.test_mine import make_bank, make_log, shard_dir, shifted
 
 AV2_DIR = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "av2"

@@ -11,21 +11,21 @@ import pytest
 from bank.augment import interpolate_2hz_to_10hz
 from bank.io import write_bank
 from bank.schema import SourceKind
+from pipeline.formats.negatives import NegativeTable
 from pipeline.mining import (
     FAILURE_NAMES,
     FailureKind,
     MineConfig,
-    NegativeTable,
     mine_scene,
     perturb_expert,
     perturbation_grid,
     primary_failure,
     qualifying_failures,
-    run_mine,
     select_negatives,
 )
 from pipeline.pdm import LabelCol
 from pipeline.scenes import cut_scenes
+from pipeline.stages.mine import run_mine
 from pipeline.types import AgentFrames, DrivingCommand, Lane, LogSegment, MapData, MapPolygon, Scene
 from tests.conftest import _jpeg, make_straight_log
 
@@ -234,7 +234,7 @@ def test_run_mine_outputs_manifest_and_table(mined):
     assert z["poses"].shape == (c["negatives"], 8, 3) and z["labels"].shape == (c["negatives"], len(COLUMNS))
     assert 3 not in z["bank_index"].tolist()  # the expert's own entry is never a negative
     done = json.loads((root / "neg/negatives/train/parked.done.json").read_text())
-    assert done["scene_ids"] == [s.obs.scene_id for s in scenes]
+    assert done["summary"]["scene_ids"] == [s.obs.scene_id for s in scenes]
     table = NegativeTable(root / "neg")
     poses, labels, cols = table.get(scenes[0].obs.scene_id)
     assert cols == COLUMNS and poses.dtype == np.float32 and labels.shape == (len(poses), len(cols))

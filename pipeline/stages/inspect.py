@@ -23,7 +23,8 @@ import numpy as np
 from dawam_core.config import field_help
 from dawam_core.console import eprint, progress
 from dawam_core.io import atomic_write_bytes, atomic_write_json, atomic_write_text
-from pipeline.mining import FAILURE_NAMES, NegativeTable
+from pipeline.formats.negatives import NegativeTable
+from pipeline.mining import FAILURE_NAMES
 from pipeline.render.bev import EXPERT_BGR, FAILURE_BGR, HIGHLIGHT_BGR, Trajectory, default_view, render_bev
 from pipeline.types import LOG_DT_S, STATIC_TYPES, Scene, SceneAgentCol
 
