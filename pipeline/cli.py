@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dawam_core.cli import HelpFormatter, run_command
+from dawam_core.cli import EXIT_OK, EXIT_PARTIAL, HelpFormatter, run_command
 from dawam_core.config import add_config_args, load_config, overrides_from_args
 
 
@@ -32,6 +32,11 @@ def _load(cls: type, args: argparse.Namespace, table: str, extra: dict[str, Any]
     return load_config(cls, args.config, ov, table=table)
 
 
+def _exit(man: dict[str, Any], produced: int) -> int:
+    """0 when every input was used; 1 when some input was rejected or nothing was produced (docs/cli.md)."""
+    return EXIT_PARTIAL if man.get("rejected") or not produced else EXIT_OK
+
+
 # -- subcommands -------------------------------------------------------------------------------------------------
 
 
@@ -40,15 +45,15 @@ def _cmd_synth(args: argparse.Namespace) -> int:
     from pipeline.stages.synth import run_synth
 
     cfg = _load(SynthConfig, args, "synth")
-    run_synth(args.out, num_logs=args.logs, seed=args.seed, cfg=cfg, workers=args.workers)
-    return 0
+    man = run_synth(args.out, num_logs=args.logs, seed=args.seed, cfg=cfg, workers=args.workers, force=args.force)
+    return _exit(man, man["counts"]["logs"] or not args.logs)
 
 
 def _cmd_import_av2(args: argparse.Namespace) -> int:
     from pipeline.stages.import_av2 import ImportAv2Config, run_import_av2
 
-    summary = run_import_av2(args.log_dirs, args.out, _load(ImportAv2Config, args, "import_av2"))
-    return 0 if summary["counts"]["logs_written"] else 1
+    man = run_import_av2(args.log_dirs, args.out, _load(ImportAv2Config, args, "import_av2"))
+    return _exit(man, man["counts"]["logs_written"])
 
 
 def _cmd_convert(args: argparse.Namespace) -> int:
@@ -62,7 +67,7 @@ def _cmd_convert(args: argparse.Namespace) -> int:
         extra["scenes"] = scene_ov
     cfg = _load(ConvertConfig, args, "convert", extra)
     man = run_convert(args.logs, args.out, cfg)
-    return 0 if man["counts"]["logs_converted"] else 1
+    return _exit(man, man["counts"]["logs_converted"])
 
 
 def _cmd_info(args: argparse.Namespace) -> int:
@@ -76,8 +81,9 @@ def _cmd_score_scene(args: argparse.Namespace) -> int:
     import numpy as np
 
     from pipeline.pdm import score_scene_file
+    from pipeline.stages.label import load_trajectories
 
-    cands = np.load(args.candidates, allow_pickle=False) if args.candidates else None
+    cands = load_trajectories(args.candidates) if args.candidates else None
     labels = score_scene_file(args.scene, cands, args.mode, args.out)
     print(f"score-scene: {len(labels.pdms)} candidates, mean PDMS {float(np.mean(labels.pdms)):.4f} -> {args.out}")
     return 0
@@ -88,7 +94,7 @@ def _cmd_label(args: argparse.Namespace) -> int:
 
     cfg = _load(LabelStageConfig, args, "label")
     man = run_label(args.shards, args.vocab, args.out, cfg)
-    return 0 if man["counts"]["shards_labelled"] else 1
+    return _exit(man, man["counts"]["shards_labelled"])
 
 
 def _cmd_build_bank(args: argparse.Namespace) -> int:
@@ -105,7 +111,7 @@ def _cmd_mine(args: argparse.Namespace) -> int:
 
     cfg = _load(MineConfig, args, "mine")
     man = run_mine(args.shards, args.bank, args.out, cfg)
-    return 0 if man["counts"].get("shards_mined", 0) else 1
+    return _exit(man, man["counts"]["shards_mined"])
 
 
 def _cmd_inspect(args: argparse.Namespace) -> int:
@@ -131,6 +137,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--logs", type=int, default=8, help="number of logs")
     p.add_argument("--seed", type=int, default=0, help="seed: same seed, identical bytes")
     p.add_argument("--workers", type=int, default=0, help="worker processes (0 = inline)")
+    p.add_argument("--force", action="store_true", help="rewrite logs that are already complete")
     from pipeline.sources.synth import SynthConfig
 
     _config_flags(p, "synth", SynthConfig)

@@ -75,8 +75,10 @@ def test_convert_bad_log_resume_and_determinism(small_logs, tmp_path, capsys):
     data = (logs / "synth_1_0000.mcap").read_bytes()
     bad.write_bytes(data[: len(data) // 2])  # truncated
     out = tmp_path / "shards"
-    assert pipe_main(["convert", str(logs), "--out", str(out), "--split", "test=*_0002.mcap"]) == 0
-    man = json.loads((out / "manifest.json").read_text())
+    # exit 1: the run finished but rejected an input (a script can tell it from a clean run)
+    assert pipe_main(["convert", str(logs), "--out", str(out), "--split", "test=*_0002.mcap"]) == 1
+    man_bytes = (out / "manifest.json").read_bytes()
+    man = json.loads(man_bytes)
     assert man["counts"]["logs_converted"] == 3 and man["counts"]["logs_rejected"] == 1
     assert "zz_broken.mcap" in man["rejected"][0]["input"]
     assert "zz_broken.mcap" in capsys.readouterr().err
@@ -86,13 +88,12 @@ def test_convert_bad_log_resume_and_determinism(small_logs, tmp_path, capsys):
     # simulate an interruption: one unit's outputs gone, another's completion record gone
     tars[0].unlink()
     next(out.rglob("*.done.json")).unlink()
-    assert pipe_main(["convert", str(logs), "--out", str(out), "--split", "test=*_0002.mcap"]) == 0
+    assert pipe_main(["convert", str(logs), "--out", str(out), "--split", "test=*_0002.mcap"]) == 1
     assert {p: p.read_bytes() for p in sorted(out.rglob("*.tar"))} == before
-    man2 = json.loads((out / "manifest.json").read_text())
-    assert man2["shards"] == man["shards"] and man2["counts"] == man["counts"]
+    assert (out / "manifest.json").read_bytes() == man_bytes  # resumed run: the same manifest, byte for byte
     # a fresh run with two workers writes the same bytes
     out2 = tmp_path / "shards2"
-    assert pipe_main(["convert", str(logs), "--out", str(out2), "--split", "test=*_0002.mcap", "--workers", "2"]) == 0
+    assert pipe_main(["convert", str(logs), "--out", str(out2), "--split", "test=*_0002.mcap", "--workers", "2"]) == 1
     for p, b in before.items():
         assert (out2 / p.relative_to(out)).read_bytes() == b
     assert pipe_main(["info", str(out)]) == 0

@@ -115,7 +115,16 @@ def score_scene_file(scene_npz: Path, candidates: np.ndarray | None = None, mode
     ``collision_agent``/``dac_step`` and, in v2, ``tlc``/``lk``/``hc``/``epdms``) to ``out_npz`` when given.
     """
     scene_npz = Path(scene_npz)
-    with np.load(scene_npz, allow_pickle=False) as z:
+    try:
+        loaded = np.load(scene_npz, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+        if isinstance(e, FileNotFoundError):
+            raise
+        raise ValueError(f"{scene_npz}: not a readable scene .npz ({e})") from None
+    if not isinstance(loaded, np.lib.npyio.NpzFile):
+        raise ValueError(f"{scene_npz}: is a single .npy array, expected a scene .npz with the keys "
+                         f"{list(PlainScene.KEYS)} (docs/formats.md); pass trajectories with --candidates")
+    with loaded as z:
         arrays = {k: z[k] for k in z.files}
     scene = PlainScene.from_arrays(arrays, source=str(scene_npz))
     if candidates is None:

@@ -2,18 +2,20 @@
 
 from __future__ import annotations
 
-import json
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
+from bank.schema import INFO_FILE, META_FILE, POSES_10HZ_FILE, POSES_FILE
 from dawam_core.config import field_help, to_dict
 from dawam_core.console import eprint, progress
 from dawam_core.io import sha256_file
-from dawam_core.manifest import read_manifest, write_manifest
+from dawam_core.manifest import read_manifest
 from pipeline.formats.shard import SceneDataset, list_shards
+from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
 from pipeline.types import EgoStatusCol
 
 
@@ -66,53 +68,97 @@ def collect_experts(shard_dirs: list[Path], split: str | None) -> tuple[np.ndarr
     return (np.stack(poses).astype(np.float32) if n else np.zeros((0, 40, 3), np.float32)), meta
 
 
-def run_build_bank(shard_dirs: list[str | Path], out_dir: str | Path, cfg: BuildBankConfig) -> dict[str, Any]:
-    from bank.augment import augment_experts
-    from bank.io import write_bank, write_vocab
-    from bank.kmeans import build_vocabulary, coverage
+BANK_STAGE_VERSION = 1
 
-    dirs = [Path(d) for d in shard_dirs]
-    out_dir = Path(out_dir)
-    for d in dirs:
-        list_shards(d)  # fails early with a clear message when d is not a shard directory
-    p10, meta = collect_experts(dirs, cfg.split or None)
+
+@dataclass(frozen=True)
+class _BankParams:
+    shard_dirs: tuple[Path, ...]
+    cfg: BuildBankConfig
+
+
+def _bank_unit(p: _BankParams, out: Outputs) -> dict[str, Any]:
+    from bank.augment import augment_experts
+    from bank.io import write_bank
+
+    cfg = p.cfg
+    p10, meta = collect_experts(list(p.shard_dirs), cfg.split or None)
     n_experts = len(p10)
     if n_experts == 0:
-        raise ValueError(f"no scenes of split {cfg.split!r} in {[str(d) for d in dirs]}")
+        raise ValueError(f"no scenes of split {cfg.split!r} in {[str(d) for d in p.shard_dirs]}")
     p2, p10, meta = augment_experts(p10, meta, mirrored=cfg.mirrored, lateral_offsets_m=cfg.lateral_offsets_m,
                                     longitudinal_scales=cfg.longitudinal_scales,
                                     heading_offsets_rad=cfg.heading_offsets_rad)
-    inputs = {}
-    for d in dirs:
-        for s in list_shards(d, cfg.split or None):
-            inputs[str(s.path)] = sha256_file(s.path)
-    info = {"config": to_dict(cfg), "shard_dirs": [str(d) for d in dirs], "num_experts": n_experts}
-    write_bank(out_dir, p2, p10, meta, info)
-    vocabs: dict[str, Any] = {}
-    expert_p2 = p2[:n_experts]
-    for k in cfg.vocab_sizes:
-        if k > len(p2):
-            eprint(f"build-bank: skipping vocab_{k}: only {len(p2)} bank entries (augment with --mirrored, "
-                   "--lateral-offsets-m=..., --longitudinal-scales=..., or ask for a smaller K)")
-            vocabs[str(k)] = {"skipped": f"only {len(p2)} bank entries"}
-            continue
-        vocab = build_vocabulary(p2, k, seed=cfg.seed, iters=cfg.kmeans_iters, device=cfg.device)
-        path = write_vocab(out_dir, vocab)
-        cov = coverage(expert_p2, vocab)
-        vocabs[str(k)] = {"file": path.name, "sha256": sha256_file(path), "coverage_ade_m": cov}
-        eprint(f"build-bank: vocab_{k}: expert→nearest entry ADE p50 {_get(cov, 'p50'):.3f} m, "
-               f"p90 {_get(cov, 'p90'):.3f} m, max {_get(cov, 'max'):.3f} m")
+    for name in (POSES_FILE, POSES_10HZ_FILE, META_FILE, INFO_FILE):
+        out.path(name)
+    write_bank(out.out_dir, p2, p10, meta, {"config": to_dict(cfg), "shard_dirs": [str(d) for d in p.shard_dirs],
+                                            "num_experts": n_experts})
     kinds = {str(int(k)): int(c) for k, c in zip(*np.unique(meta["kind"], return_counts=True))}
-    counts = {"experts": n_experts, "entries": int(len(p2)), "entries_by_kind": kinds,
-              "vocabularies": [int(k) for k in cfg.vocab_sizes if "file" in vocabs[str(k)]]}
-    write_manifest(out_dir, stage="build-bank", config=to_dict(cfg), inputs=inputs, counts=counts,
-                   extra={"vocabularies": vocabs,
-                          "shard_manifests": {str(d): read_manifest(d).get("counts", {}) for d in dirs}})
-    eprint(f"build-bank: {len(p2)} entries ({n_experts} experts), vocabularies {counts['vocabularies']} -> {out_dir}")
+    return {"experts": n_experts, "entries": int(len(p2)), "entries_by_kind": kinds}
+
+
+@dataclass(frozen=True)
+class _VocabParams:
+    k: int
+    num_experts: int
+    cfg: BuildBankConfig
+
+
+def _vocab_unit(p: _VocabParams, out: Outputs) -> dict[str, Any]:
+    from bank.io import load_bank, write_vocab
+    from bank.kmeans import build_vocabulary, coverage
+
+    p2 = np.asarray(load_bank(out.out_dir, mmap=False).poses)
+    if p.k > len(p2):
+        eprint(f"build-bank: skipping vocab_{p.k}: only {len(p2)} bank entries (augment with --mirrored, "
+               "--lateral-offsets-m=..., --longitudinal-scales=..., or ask for a smaller K)")
+        return {"skipped": f"only {len(p2)} bank entries"}
+    vocab = build_vocabulary(p2, p.k, seed=p.cfg.seed, iters=p.cfg.kmeans_iters, device=p.cfg.device)
+    path = write_vocab(out.out_dir, vocab)
+    out.path(path.name)
+    cov = coverage(p2[:p.num_experts], vocab)
+    eprint(f"build-bank: vocab_{p.k}: expert→nearest entry ADE p50 {_get(cov, 'p50'):.3f} m, "
+           f"p90 {_get(cov, 'p90'):.3f} m, max {_get(cov, 'max'):.3f} m")
+    return {"file": path.name, "sha256": sha256_file(path), "coverage_ade_m": cov}
+
+
+def run_build_bank(shard_dirs: list[str | Path], out_dir: str | Path, cfg: BuildBankConfig) -> dict[str, Any]:
+    """Collect and augment the experts of ``shard_dirs`` into a bank, then cluster each vocabulary; resumable: the
+    bank is rebuilt when a shard or the collection config changed, a vocabulary when the bank or its k-means
+    settings changed (or a file was deleted or altered)."""
+    dirs = [Path(d) for d in shard_dirs]
+    out_dir = Path(out_dir)
+    shards = [s for d in dirs for s in list_shards(d, cfg.split or None)]  # validates every shard directory
+    bank_cfg = {k: v for k, v in to_dict(cfg).items() if k not in ("vocab_sizes", "seed", "kmeans_iters", "device")}
+    bank_unit = Unit(name="bank", record="bank.done.json", inputs=tuple((str(s.path), str(s.path)) for s in shards),
+                     params=_BankParams(tuple(dirs), cfg))
+    with stage_output(out_dir, "build-bank"):
+        res = run_stage("build-bank", out_dir, [bank_unit], _bank_unit, config=bank_cfg,
+                        format_version=BANK_STAGE_VERSION, unit_word="bank")
+        if res.rejected:
+            raise ValueError(res.rejected[0]["reason"])
+        bank = res.summaries[0]
+        vocab_units = [Unit(name=f"vocab_{k}", record=f"vocab_{k}.done.json", inputs=(("bank", str(out_dir / INFO_FILE)),),
+                            params=_VocabParams(int(k), bank["experts"], cfg), key_extra={"k": int(k)})
+                       for k in cfg.vocab_sizes]
+        vres = run_stage("build-bank", out_dir, vocab_units, _vocab_unit,
+                         config={"seed": cfg.seed, "kmeans_iters": cfg.kmeans_iters}, format_version=BANK_STAGE_VERSION,
+                         unit_word="vocabulary")
+        vocabs = {str(k): v for k, v in zip(cfg.vocab_sizes, vres.summaries)}
+        counts = {"experts": bank["experts"], "entries": bank["entries"], "entries_by_kind": bank["entries_by_kind"],
+                  "vocabularies": [int(k) for k in cfg.vocab_sizes if "file" in vocabs.get(str(k), {})]}
+        result = dataclasses.replace(vres, rejected=res.rejected + vres.rejected, resumed=res.resumed + vres.resumed,
+                                     total=res.total + vres.total)
+        write_stage_manifest(out_dir, "build-bank", result, config=to_dict(cfg), inputs=res.input_hashes,
+                             counts=counts,
+                             extra={"vocabularies": vocabs,
+                                    "shard_manifests": {str(d): read_manifest(d).get("counts", {}) for d in dirs}})
+    eprint(f"build-bank: {bank['entries']} entries ({bank['experts']} experts), vocabularies {counts['vocabularies']} "
+           f"({result.resumed} of {result.total} units already done) -> {out_dir}")
     if not counts["vocabularies"]:
         raise ValueError(f"none of the requested vocabularies {list(cfg.vocab_sizes)} could be built from "
-                         f"{len(p2)} bank entries; the bank itself was written to {out_dir}")
-    return json.loads((out_dir / "manifest.json").read_text())
+                         f"{bank['entries']} bank entries; the bank itself was written to {out_dir}")
+    return read_manifest(out_dir)
 
 
 def _get(cov: Any, key: str) -> float:

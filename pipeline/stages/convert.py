@@ -7,6 +7,7 @@ units whose log, scene config or split changed, or whose outputs were deleted or
 
 from __future__ import annotations
 
+import dataclasses
 import fnmatch
 from collections import Counter
 from dataclasses import dataclass
@@ -160,7 +161,7 @@ def run_convert(inputs: list[str | Path], out_dir: str | Path, cfg: ConvertConfi
             "skipped_t0": dict(sorted(skipped.items())),
             "bytes": sum(s["shard_bytes"] for s in shards),
         }
-        result = type(result)(summaries=records, rejected=rejected, resumed=result.resumed, total=result.total)
+        result = dataclasses.replace(result, summaries=records, rejected=rejected)
         write_stage_manifest(out_dir, "convert", result, config=manifest_config(cfg),
                              inputs={rec["input"]: rec["input_sha256"] for rec in records}, counts=counts,
                              extra={"layout_version": LAYOUT_VERSION, "shard_format_version": SHARD_FORMAT_VERSION,

@@ -1,4 +1,5 @@
-"""``dawam-pipeline import-av2``: Argoverse 2 sensor logs → layout-v1 MCAP logs (one work unit per log)."""
+"""``dawam-pipeline import-av2``: Argoverse 2 sensor logs → layout-v1 MCAP logs (one runner unit per log, keyed by
+the content of every file the importer reads and the import config)."""
 
 from __future__ import annotations
 
@@ -8,9 +9,9 @@ from typing import Any
 
 from dawam_core.config import field_help, manifest_config
 from dawam_core.console import eprint
-from dawam_core.io import sha256_file
-from dawam_core.manifest import write_manifest
-from pipeline.stages.parallel import collect, map_units
+from dawam_core.io import safe_name
+from dawam_core.manifest import read_manifest
+from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -52,48 +53,52 @@ def find_av2_logs(paths: list[Path]) -> list[Path]:
     return sorted(out)
 
 
+AV2_IMPORT_VERSION = 1
+
+
+def _log_files(d: Path) -> tuple[tuple[str, str], ...]:
+    """The files of an AV2 log directory that the importer reads, as runner inputs (role = path inside the log)."""
+    files = sorted(f for f in d.rglob("*") if f.is_file() and f.suffix in (".feather", ".json", ".jpg"))
+    return tuple((str(f.relative_to(d)), str(f)) for f in files)
+
+
 @dataclass(frozen=True)
-class _Unit:
+class _Params:
     log_dir: Path
-    out_dir: Path
     cfg: ImportAv2Config
 
 
-def _hash_dir(d: Path) -> dict[str, str]:
-    return {str(f): sha256_file(f) for f in sorted(d.rglob("*")) if f.is_file() and f.suffix in (".feather", ".json", ".jpg")}
-
-
-def _import_one(unit: _Unit) -> dict[str, Any]:
+def _import_one(p: _Params, out: Outputs) -> dict[str, Any]:
     from pipeline.log import write_log
     from pipeline.sources.av2 import CommandRule, import_av2_log
 
-    cfg = unit.cfg
-    out = unit.out_dir / f"av2_{unit.log_dir.name}.mcap"
-    hashes = _hash_dir(unit.log_dir)
-    if out.exists() and not cfg.force:
-        return {"file": out.name, "inputs": hashes, "resumed": True}
+    cfg = p.cfg
     rule = CommandRule(lookahead_m=cfg.command_lookahead_m, lookahead_s=cfg.command_lookahead_s,
                        turn_deg=cfg.command_turn_deg)
-    log = import_av2_log(unit.log_dir, render_camera=cfg.render_camera, command_rule=rule,
+    log = import_av2_log(p.log_dir, render_camera=cfg.render_camera, command_rule=rule,
                          jpeg_quality=cfg.jpeg_quality)
-    write_log(log, out)
-    return {"file": out.name, "inputs": hashes, "resumed": False, "poses": int(len(log.pose_time_ns)),
-            "agents_rows": int(len(log.agents.track_id)), "images": len(log.image_jpeg)}
+    name = f"av2_{p.log_dir.name}.mcap"
+    write_log(log, out.path(name))
+    return {"file": name, "poses": int(len(log.pose_time_ns)), "agents_rows": int(len(log.agents.track_id)),
+            "images": len(log.image_jpeg)}
 
 
 def run_import_av2(log_dirs: list[Path], out_dir: Path, cfg: ImportAv2Config | None = None) -> dict[str, Any]:
+    """Import every AV2 log found in ``log_dirs`` into ``out_dir``; returns the manifest."""
     cfg = cfg or ImportAv2Config()
     out_dir = Path(out_dir)
     logs = find_av2_logs(log_dirs)
     if not logs:
         raise FileNotFoundError(f"no Argoverse 2 log directories (with annotations.feather) in {log_dirs}")
-    units = [_Unit(d, out_dir, cfg) for d in logs]
-    results = map_units(_import_one, units, workers=cfg.workers, desc="import-av2", unit="log")
-    records, rejected, resumed = collect(results, logs, "import-av2")
-    inputs = {path: sha for rec in records for path, sha in rec["inputs"].items()}
-    written = [rec["file"] for rec in records]
-    counts = {"logs": len(logs), "logs_written": len(written), "logs_rejected": len(rejected)}
-    write_manifest(out_dir, stage="import-av2", config=manifest_config(cfg), inputs=inputs,
-                   counts=counts, rejected=rejected, extra={"logs": sorted(written)})
-    eprint(f"import-av2: {len(written)}/{len(logs)} logs ({resumed} already there) -> {out_dir}")
-    return {"counts": counts, "rejected": rejected}
+    units = [Unit(name=str(d), record=f"av2_{safe_name(d.name, 'AV2 log directory name')}.done.json",
+                  inputs=_log_files(d), params=_Params(d, cfg)) for d in logs]
+    with stage_output(out_dir, "import-av2"):
+        result = run_stage("import-av2", out_dir, units, _import_one, config=manifest_config(cfg),
+                           format_version=AV2_IMPORT_VERSION, workers=cfg.workers, force=cfg.force, unit_word="log")
+        written = sorted(rec["file"] for rec in result.summaries)
+        counts = {"logs": len(logs), "logs_written": len(written), "logs_rejected": len(result.rejected)}
+        write_stage_manifest(out_dir, "import-av2", result, config=manifest_config(cfg), inputs=result.input_hashes,
+                             counts=counts, extra={"logs": written})
+    eprint(f"import-av2: {len(written)}/{len(logs)} logs ({result.resumed} already there, {len(result.rejected)} "
+           f"rejected) -> {out_dir}")
+    return read_manifest(out_dir)

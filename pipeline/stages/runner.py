@@ -132,7 +132,7 @@ def _execute(job: _Job) -> dict[str, Any]:
     if not job.force:
         rec = _record_is_current(record_path, key, job.out_dir)
         if rec is not None:
-            return rec["summary"] | {"resumed": True}
+            return {"summary": rec["summary"], "inputs": inputs, "resumed": True}
     outputs = Outputs(job.out_dir)
     summary = job.fn(unit.params, outputs)
     record = {
@@ -142,18 +142,20 @@ def _execute(job: _Job) -> dict[str, Any]:
         "summary": summary,
     }
     atomic_write_json(record_path, record)
-    return summary
+    return {"summary": summary, "inputs": inputs, "resumed": False}
 
 
 @dataclass(frozen=True)
 class StageResult:
-    """What every stage gets back: summaries of the good units (input order), rejected inputs, resumed count."""
+    """What every stage gets back: summaries of the good units (input order), rejected inputs, resumed count, and
+    the content hash of every input of the good units (path → sha256, for the manifest's ``inputs``)."""
 
     summaries: list[dict[str, Any]]
     rejected: list[dict[str, str]]
     resumed: int
     total: int
-    config_sha256: str = field(default="")
+    input_hashes: dict[str, str] = field(default_factory=dict)
+    config_sha256: str = ""
 
 
 @contextmanager
@@ -181,9 +183,10 @@ def run_stage(stage: str, out_dir: str | Path, units: Sequence[Unit], fn: UnitFn
     config_sha = sha256_json(config)
     jobs = [_Job(fn, u, out_dir, stage, format_version, config_sha, force) for u in units]
     results = map_units(_execute, jobs, workers=workers, backend=(backend or None), desc=stage, unit=unit_word)
-    summaries, rejected, resumed = collect(results, names, stage)
-    return StageResult(summaries=summaries, rejected=rejected, resumed=resumed, total=len(units),
-                       config_sha256=config_sha)
+    values, rejected, resumed = collect(results, names, stage)
+    hashes = {v["path"]: v["sha256"] for val in values for v in val["inputs"].values()}
+    return StageResult(summaries=[v["summary"] for v in values], rejected=rejected, resumed=resumed,
+                       total=len(units), input_hashes=hashes, config_sha256=config_sha)
 
 
 def write_stage_manifest(out_dir: str | Path, stage: str, result: StageResult, *, config: dict[str, Any],
