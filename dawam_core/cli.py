@@ -42,6 +42,9 @@ def run_command(prog: str, args: argparse.Namespace) -> int:
     """Run a parsed subcommand (``args.func``) and map its outcome to an exit code (see the module docstring)."""
     try:
         return int(args.func(args) or 0)
+    except BrokenPipeError:  # the reader went away (`... | head`): stop quietly, as Unix tools do
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return EXIT_PARTIAL
     except KeyboardInterrupt:
         print(f"{prog} {args.command}: interrupted (rerun the same command to resume)", file=sys.stderr)
         return EXIT_INTERRUPTED

@@ -55,17 +55,18 @@ def small_logs(tmp_path_factory):
     return d
 
 
-def test_synth_is_deterministic_and_resumes(small_logs, tmp_path):
+def test_synth_is_deterministic_and_resumes(small_logs, tmp_path, capsys):
     again = tmp_path / "again"
     assert pipe_main(["synth", "--out", str(again), "--logs", "3", "--seed", "1", "--duration-s", "7",
                       "--image-width", "128", "--image-height", "64"]) == 0
     for p in sorted(small_logs.glob("*.mcap")):
         assert p.read_bytes() == (again / p.name).read_bytes()
-    man = json.loads((again / "manifest.json").read_text())
+    man = (again / "manifest.json").read_bytes()
+    assert "(3 written" in capsys.readouterr().err
     assert pipe_main(["synth", "--out", str(again), "--logs", "3", "--seed", "1", "--duration-s", "7",
                       "--image-width", "128", "--image-height", "64"]) == 0
-    assert json.loads((again / "manifest.json").read_text())["counts"]["skipped"] == 3
-    assert man["counts"]["written"] == 3
+    assert "(0 written, 3 already there" in capsys.readouterr().err
+    assert (again / "manifest.json").read_bytes() == man
 
 
 def test_convert_bad_log_resume_and_determinism(small_logs, tmp_path, capsys):

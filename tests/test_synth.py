@@ -212,10 +212,10 @@ def test_commands_turns_stops_and_pedestrians():
         assert max(np.linalg.norm(v[-1] - v[0]) for v in tracks.values()) > 3.0
 
 
-def test_run_synth_writes_readable_resumable_identical(tmp_path: Path):
+def test_run_synth_writes_readable_resumable_identical(tmp_path: Path, capsys):
     cfg = SynthConfig(duration_s=2.0, image_width=96, image_height=48)
     c1 = run_synth(tmp_path / "a", num_logs=2, seed=11, cfg=cfg)
-    assert c1["counts"]["written"] == 2 and c1["counts"]["failed"] == 0
+    assert c1["counts"]["logs"] == 2 and c1["counts"]["failed"] == 0 and "(2 written" in capsys.readouterr().err
     files = sorted((tmp_path / "a").glob("*.mcap"))
     assert [f.name for f in files] == ["synth_11_0000.mcap", "synth_11_0001.mcap"]
     assert (tmp_path / "a" / "manifest.json").exists()
@@ -226,7 +226,8 @@ def test_run_synth_writes_readable_resumable_identical(tmp_path: Path):
     assert len(log.image_jpeg) == len(ref.image_jpeg)
     mtime = files[0].stat().st_mtime_ns
     c2 = run_synth(tmp_path / "a", num_logs=2, seed=11, cfg=cfg)
-    assert c2["counts"]["skipped"] == 2 and c2["counts"]["written"] == 0 and files[0].stat().st_mtime_ns == mtime
+    assert "(0 written, 2 already there" in capsys.readouterr().err and files[0].stat().st_mtime_ns == mtime
+    assert c2 == c1  # a resumed run writes the same manifest
     run_synth(tmp_path / "b", num_logs=2, seed=11, cfg=cfg)
     for f in files:
         assert f.read_bytes() == (tmp_path / "b" / f.name).read_bytes()

@@ -135,8 +135,8 @@ def run_build_bank(shard_dirs: list[str | Path], out_dir: str | Path, cfg: Build
     with stage_output(out_dir, "build-bank"):
         res = run_stage("build-bank", out_dir, [bank_unit], _bank_unit, config=bank_cfg,
                         format_version=BANK_STAGE_VERSION, unit_word="bank")
-        if res.rejected:
-            raise ValueError(res.rejected[0]["reason"])
+        if res.rejected:  # the bank is the one unit everything else needs
+            raise ValueError(res.rejected[0]["reason"].partition(": ")[2] or res.rejected[0]["reason"])
         bank = res.summaries[0]
         vocab_units = [Unit(name=f"vocab_{k}", record=f"vocab_{k}.done.json", inputs=(("bank", str(out_dir / INFO_FILE)),),
                             params=_VocabParams(int(k), bank["experts"], cfg), key_extra={"k": int(k)})

@@ -35,9 +35,10 @@ def describe(out_dir: str | Path) -> str:
         lines.append(f"  {'split':<8} {'log':<44} {'scenes':>6} {'size':>10}  skipped t0s")
         for s in shards:
             sk = ", ".join(f"{a}={b}" for a, b in s.get("skipped", {}).items()) or "-"
-            lines.append(f"  {s['split']:<8} {s['log_id'][:44]:<44} {s['num_scenes']:>6} "
+            log = str(s.get("log_id") or Path(str(s.get("shard", s.get("file", "?")))).name.removesuffix(".tar"))
+            lines.append(f"  {s.get('split', '?'):<8} {log[:44]:<44} {s.get('num_scenes', 0):>6} "
                          f"{_fmt_bytes(s.get('shard_bytes', 0)):>10}  {sk}")
-        total = sum(s["num_scenes"] for s in shards)
+        total = sum(int(s.get("num_scenes", 0)) for s in shards)
         if total:
             per = sum(s.get("shard_bytes", 0) for s in shards) / total
             lines.append(f"  {total} scenes, {_fmt_bytes(per)} per scene")

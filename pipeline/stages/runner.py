@@ -91,13 +91,19 @@ class _Job:
     force: bool
 
 
-def _input_hashes(unit: Unit) -> dict[str, dict[str, str]]:
+def _input_hashes(unit: Unit, out_dir: Path) -> dict[str, dict[str, str]]:
+    """role → path and sha256 of each input; inputs inside ``out_dir`` (an earlier unit's output) are recorded
+    relative to it, so records do not depend on where the output directory lives."""
     out = {}
+    root = out_dir.resolve()
     for role, path in unit.inputs:
         try:
-            out[role] = {"path": str(path), "sha256": sha256_file(path)}
+            sha = sha256_file(path)
         except IsADirectoryError:
             raise ArtifactError(f"{path}: is a directory, expected a file ({role})") from None
+        resolved = Path(path).resolve()
+        shown = str(resolved.relative_to(root)) if resolved.is_relative_to(root) else str(path)
+        out[role] = {"path": shown, "sha256": sha}
     return out
 
 
@@ -126,7 +132,7 @@ def _record_is_current(path: Path, key: str, out_dir: Path) -> dict[str, Any] | 
 
 def _execute(job: _Job) -> dict[str, Any]:
     unit = job.unit
-    inputs = _input_hashes(unit)
+    inputs = _input_hashes(unit, job.out_dir)
     key = unit_key(job.stage, job.format_version, job.config_sha256, inputs, unit.key_extra)
     record_path = inside(job.out_dir, unit.record, "record path")
     if not job.force:

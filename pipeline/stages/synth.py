@@ -58,13 +58,12 @@ def run_synth(out_dir: Path, num_logs: int, seed: int, cfg: SynthConfig, workers
             s = scenario_for(seed, i, cfg)
             scenarios[s] = scenarios.get(s, 0) + 1
         ok = result.summaries
-        counts = {"logs": len(ok), "written": len(ok) - result.resumed, "skipped": result.resumed,
-                  "failed": len(result.rejected), "scenarios": dict(sorted(scenarios.items()))}
+        counts = {"logs": len(ok), "failed": len(result.rejected), "scenarios": dict(sorted(scenarios.items()))}
         from dawam_core.io import sha256_file
 
         write_stage_manifest(out, "synth", result, config={**to_dict(cfg), "seed": int(seed), "num_logs": num_logs},
                              inputs={}, counts=counts,
                              extra={"outputs": {v["file"]: sha256_file(out / v["file"]) for v in ok}})
-    eprint(f"synth: {counts['logs']} logs in {out} ({counts['written']} written, {counts['skipped']} already there, "
+    eprint(f"synth: {counts['logs']} logs in {out} ({len(ok) - result.resumed} written, {result.resumed} already there, "
            f"{counts['failed']} failed)")
     return read_manifest(out)
