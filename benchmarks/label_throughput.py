@@ -70,7 +70,8 @@ def synthetic_scene(num_agents: int, rng: np.random.Generator, ego_v: float = 10
     off = np.concatenate([[0], np.cumsum([len(r) for r in ring])])
     cl_x = np.linspace(x0, x1, 351)
     return PlainScene(
-        ego=np.array([0.0, 0.0, 0.0, ego_v, 0.0, 0.0, 0.0]), agent_tokens=np.array([f"a{n}" for n in range(num_agents)]),
+        ego=np.array([0.0, 0.0, 0.0, ego_v, 0.0, 0.0, 0.0]),
+        agent_tokens=np.array([f"a{n}" for n in range(num_agents)]),
         agent_types=np.array(types, dtype="<U16"), agent_states=states, agent_valid=np.ones((frames, num_agents), bool),
         map_poly_xy=np.concatenate(ring), map_poly_offsets=off, map_poly_layer=np.array([p[0] for p in polys]),
         map_poly_id=np.array([p[1] for p in polys]), route_lane_ids=np.array(route),
@@ -140,7 +141,8 @@ def main(argv: list[str] | None = None) -> None:
     for n in (0, 8, 32, 64, 128):
         c = build_context(synthetic_scene(n, np.random.default_rng(n)))
         s, t = timed(c, cands, 1)
-        print(f"  N={n:4d}: {s:.3f} CPU s  ({a.k / s:,.0f} cand/s)  nc {t['collision']:.3f} ttc {t['ttc']:.3f} fcl {t['fcl_calls']}")
+        print(f"  N={n:4d}: {s:.3f} CPU s  ({a.k / s:,.0f} cand/s)  nc {t['collision']:.3f} ttc {t['ttc']:.3f} "
+              f"fcl {t['fcl_calls']}")
 
 
 def av2_benchmark(cands: np.ndarray, repeat: int) -> None:

@@ -2,7 +2,8 @@
 
 For every scene: retrieve the bank trajectories within ``eps_geo`` of the expert (exact retrieval, ``bank.retrieval``;
 when more than ``max_retrieved`` qualify, by default they are taken evenly over the distance ranks, so that a dense
-bank does not fill the budget with near-copies of the expert that never fail), optionally add perturbed copies of the expert when the bank offers fewer than ``min_candidates`` close ones, label all
+bank does not fill the budget with near-copies of the expert that never fail), optionally add perturbed copies of
+the expert when the bank offers fewer than ``min_candidates`` close ones, label all
 candidates *in this scene* with the PDM labeler (``build_context`` once, one ``score`` call with the expert last: the
 label stage's code path), and keep those whose safety degrades past ``eps_safety`` relative to the expert.
 

@@ -63,7 +63,8 @@ def render() -> str:
     from pipeline.cli import build_parser as pipe_parser
 
     out = [INTRO]
-    for title, parser, prog in (("dawam-pipeline", pipe_parser(), "dawam-pipeline"), ("dawam", dawam_parser(), "dawam")):
+    for title, parser, prog in (("dawam-pipeline", pipe_parser(), "dawam-pipeline"),
+                                ("dawam", dawam_parser(), "dawam")):
         sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
         out.append(f"\n## `{title}`\n")
         for name in sub.choices:

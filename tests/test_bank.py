@@ -478,5 +478,5 @@ def test_bank_imports_only_numpy_and_torch():
             for name in names:
                 top = name.split(".")[0]
                 allowed = {"numpy", "torch", "bank", "dawam_core", "__future__"} | set(sys.stdlib_module_names)
-                assert top in allowed, f"{path.name} imports {name}: bank/ may import only numpy, torch and the dawam_core floor"
+                assert top in allowed, f"{path.name} imports {name}: bank/ may import only numpy, torch, dawam_core"
     assert retrieval.DISTANCES == ("ade", "fde", "max")

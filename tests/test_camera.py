@@ -16,14 +16,15 @@ def _road_map() -> MapData:
     """A 7 m wide road along +x from -60 to 200 m with a dashed centre line and solid edges."""
     road = MapPolygon("rb_0", np.array([[-60.0, 3.5], [200.0, 3.5], [200.0, -3.5], [-60.0, -3.5]]), "ROADBLOCK")
     x = np.linspace(-60, 200, 27)
-    lane = Lane("l0", left_xy=np.column_stack([x, np.zeros_like(x)]), right_xy=np.column_stack([x, np.full_like(x, -3.5)]),
+    lane = Lane("l0", left_xy=np.column_stack([x, np.zeros_like(x)]),
+                right_xy=np.column_stack([x, np.full_like(x, -3.5)]),
                 center_xy=np.column_stack([x, np.full_like(x, -1.75)]), left_mark="DASHED_WHITE",
                 right_mark="SOLID_WHITE")
     return MapData(drivable=(road,), lanes=(lane,), crosswalks=())
 
 
-def _agent(x: float, y: float, l: float = 4.5, w: float = 1.9, h: float = 1.6, cat: str = "vehicle"):
-    st = np.array([[x, y, h / 2, 0.0, l, w, h, 0.0, 0.0]])
+def _agent(x: float, y: float, length: float = 4.5, w: float = 1.9, h: float = 1.6, cat: str = "vehicle"):
+    st = np.array([[x, y, h / 2, 0.0, length, w, h, 0.0, 0.0]])
     return np.array(["veh_000"]), np.array([cat]), st
 
 
@@ -95,7 +96,8 @@ def test_near_plane_clipping_keeps_polygons_that_cross_it():
     m = _road_map()
     r = FrontRenderer(cam, m)
     img = r.render(EGO, 0.0, NO_AGENTS)
-    bottom = img[-3:, W // 2 + 15:W // 2 + 35]  # inside the lane, right of the centre line under the camera.reshape(-1, 3).astype(int)
+    # inside the lane, right of the centre line under the camera
+    bottom = img[-3:, W // 2 + 15:W // 2 + 35].reshape(-1, 3).astype(int)
     assert np.all(np.abs(bottom - np.array([72, 70, 68])).sum(axis=1) < 10), "road polygon dropped at the near plane"
     empty = MapData()
     bg = FrontRenderer(cam, empty).render(EGO, 0.0, NO_AGENTS)

@@ -304,7 +304,8 @@ def _kill_and_resume(args: list[str], delays_s: list[float]) -> set[int]:
 
 STAGES = {
     "synth": lambda d, out: ["synth", "--out", out, "--logs", "4", *SYNTH, "--workers", "2"],
-    "convert": lambda d, out: ["convert", str(d / "logs"), "--out", out, "--split", "val=*_0003.mcap", "--workers", "2"],
+    "convert": lambda d, out: ["convert", str(d / "logs"), "--out", out, "--split", "val=*_0003.mcap",
+                               "--workers", "2"],
     "build-bank": lambda d, out: ["build-bank", str(d / "shards"), "--out", out, "--vocab-sizes", "8,16", "--mirrored",
                                   "--lateral-offsets-m=-1,1"],
     "label": lambda d, out: ["label", str(d / "shards"), "--vocab", str(d / "bank/vocab_16.npy"), "--out", out,

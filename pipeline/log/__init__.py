@@ -13,7 +13,8 @@ in short:
 * ``/odom`` (foxglove.Odometry): written for Foxglove users; the reader ignores its content.
 * metadata record ``dawam.log_info``.
 
-:func:`~pipeline.log.write.write_log` writes protobuf messages in zstd chunks, atomically and byte-deterministically. :func:`~pipeline.log.read.read_log`
+:func:`~pipeline.log.write.write_log` writes protobuf messages in zstd chunks, atomically and
+byte-deterministically. :func:`~pipeline.log.read.read_log`
 accepts protobuf or json message encodings and zstd/lz4/uncompressed chunks, validates the layout and raises
 :class:`LogValidationError` listing every problem found (file, topic, log time, what is wrong).
 

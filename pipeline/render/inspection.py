@@ -155,7 +155,8 @@ def _html_table(rows: list[dict[str, str]]) -> str:
     return f"<table><tr>{head}</tr>{body}</table>"
 
 
-GALLERY_CSS = ("body{font-family:sans-serif;background:#1e1e1e;color:#ddd} a{color:#8cf} table{border-collapse:collapse}"
+GALLERY_CSS = ("body{font-family:sans-serif;background:#1e1e1e;color:#ddd} a{color:#8cf} "
+               "table{border-collapse:collapse}"
         "td,th{border:1px solid #555;padding:2px 6px;font-size:12px} .g{display:flex;flex-wrap:wrap}"
         ".c{margin:4px;width:%dpx;font-size:11px;word-break:break-all}")
 
@@ -340,7 +341,8 @@ def write_charts(summ: dict[str, Any], out_dir: Path, max_per_scene: int) -> lis
     rgb = {k: (v[2] / 255, v[1] / 255, v[0] / 255) for k, v in FAILURE_BGR.items()}
     paths = []
     charts = [
-        ("failure_kinds.png", "failure kinds", lambda ax: ax.bar(list(summ["per_kind"]), list(summ["per_kind"].values()),
+        ("failure_kinds.png", "failure kinds", lambda ax: ax.bar(list(summ["per_kind"]),
+                                                                         list(summ["per_kind"].values()),
                                                                   color=[rgb[k] for k in summ["per_kind"]])),
         ("distance_to_expert.png", "distance to expert (m)",
          lambda ax: ax.hist(summ["_dist"], bins=20, color="#4a90d9")),

@@ -23,7 +23,8 @@ from pipeline.types import EgoStatusCol
 class BuildBankConfig:
     """Config of build-bank (``[build_bank]`` table)."""
 
-    vocab_sizes: tuple[int, ...] = field_help("vocabulary sizes K to cluster (k-means)", default=(256, 1024, 4096, 8192))
+    vocab_sizes: tuple[int, ...] = field_help("vocabulary sizes K to cluster (k-means)",
+                                              default=(256, 1024, 4096, 8192))
     split: str = field_help("collect experts of this split (empty = all splits)", default="train")
     seed: int = field_help("k-means seed", default=0)
     kmeans_iters: int = field_help("maximum Lloyd iterations", default=50)
@@ -138,7 +139,8 @@ def run_build_bank(shard_dirs: list[str | Path], out_dir: str | Path, cfg: Build
         if res.rejected:  # the bank is the one unit everything else needs
             raise ValueError(res.rejected[0]["reason"].partition(": ")[2] or res.rejected[0]["reason"])
         bank = res.summaries[0]
-        vocab_units = [Unit(name=f"vocab_{k}", record=f"vocab_{k}.done.json", inputs=(("bank", str(out_dir / INFO_FILE)),),
+        vocab_units = [Unit(name=f"vocab_{k}", record=f"vocab_{k}.done.json",
+                            inputs=(("bank", str(out_dir / INFO_FILE)),),
                             params=_VocabParams(int(k), bank["experts"], cfg), key_extra={"k": int(k)})
                        for k in cfg.vocab_sizes]
         vres = run_stage("build-bank", out_dir, vocab_units, _vocab_unit,

@@ -144,7 +144,8 @@ def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path
             write_scene_mcap(p, sc, rec)
         else:
             p = out_dir / f"{_safe(scene)}.png"
-            atomic_write_bytes(p, png_bytes(render_scene(sc, rec, table.columns, size_px=cfg.size_px, range_m=cfg.range_m,
+            atomic_write_bytes(p, png_bytes(render_scene(sc, rec, table.columns, size_px=cfg.size_px,
+                                                         range_m=cfg.range_m,
                                  with_camera=cfg.with_camera)))
             atomic_write_text(out_dir / f"{_safe(scene)}.html",
                               scene_page(scene, p.name, table_rows(rec, table.columns)))
@@ -184,7 +185,8 @@ def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path
         chart_html = "".join(f"<img src='charts/{p.name}'>" for p in charts)
         atomic_write_text(out_dir / "index.html", (
             "<!doctype html><html><head><meta charset='utf-8'><title>mined negatives</title>"
-            f"<style>{GALLERY_CSS % cfg.thumb_px}</style></head><body><h2>Hard negatives: {html.escape(str(neg_dir))}</h2>"
+            f"<style>{GALLERY_CSS % cfg.thumb_px}</style></head><body>"
+            f"<h2>Hard negatives: {html.escape(str(neg_dir))}</h2>"
             f"<pre>{html.escape(text)}</pre>{chart_html}<p>{len(cards)} of {summ['scenes']} scenes shown "
             f"(scenes with negatives first)</p><div class='g'>{''.join(cards)}</div></body></html>\n"))
         files += [str(p) for p in charts] + [str(out_dir / "index.html")]

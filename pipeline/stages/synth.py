@@ -64,6 +64,7 @@ def run_synth(out_dir: Path, num_logs: int, seed: int, cfg: SynthConfig, workers
         write_stage_manifest(out, "synth", result, config={**to_dict(cfg), "seed": int(seed), "num_logs": num_logs},
                              inputs={}, counts=counts,
                              extra={"outputs": {v["file"]: sha256_file(out / v["file"]) for v in ok}})
-    eprint(f"synth: {counts['logs']} logs in {out} ({len(ok) - result.resumed} written, {result.resumed} already there, "
+    eprint(f"synth: {counts['logs']} logs in {out} ({len(ok) - result.resumed} written, {result.resumed} already "
+           f"there, "
            f"{counts['failed']} failed)")
     return read_manifest(out)

@@ -377,7 +377,8 @@ def to_map_data(sm: SynthMap, world_from_local_xyyaw: np.ndarray) -> MapData:
                 return o_ids[k] if k < len(o_ids) else ""
 
             lanes.append(Lane(
-                lane_id=ids[k], left_xy=transform_xy(lp.left[a:b + 1], tf), right_xy=transform_xy(lp.right[a:b + 1], tf),
+                lane_id=ids[k], left_xy=transform_xy(lp.left[a:b + 1], tf),
+                right_xy=transform_xy(lp.right[a:b + 1], tf),
                 center_xy=transform_xy(lp.center[a:b + 1], tf), is_intersection=lp.is_intersection,
                 predecessors=preds, successors=succs, left_neighbor=nb(lp.left_neighbor),
                 right_neighbor=nb(lp.right_neighbor), lane_type="VEHICLE", left_mark=lp.left_mark,
