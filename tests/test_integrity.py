@@ -265,6 +265,17 @@ def test_changed_config_redoes_affected_units(pipeline_dir, tmp_path, capsys):
     assert "(1 of 3 units already done)" in capsys.readouterr().err
 
 
+def test_import_av2_redoes_logs_when_its_config_changes(tmp_path, capsys):
+    out = tmp_path / "av2"
+    assert pipe_main(["import-av2", _av2_logs(), "--out", str(out), "--no-render-camera"]) == 0
+    assert "(0 already there" in capsys.readouterr().err
+    assert pipe_main(["import-av2", _av2_logs(), "--out", str(out), "--no-render-camera"]) == 0
+    assert "(2 already there" in capsys.readouterr().err
+    assert pipe_main(["import-av2", _av2_logs(), "--out", str(out), "--no-render-camera", "--command-turn-deg", "30"]
+                     ) == 0
+    assert "(0 already there" in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------------------------------------ kill -9
 
 
@@ -312,6 +323,16 @@ STAGES = {
                              "--workers", "2"],
     "mine": lambda d, out: ["mine", str(d / "shards"), "--bank", str(d / "bank"), "--out", out],
 }
+
+
+def _av2_logs() -> str:
+    pytest.importorskip("pyarrow", reason="the av2 extra (pyarrow) is needed to read Argoverse 2 logs")
+    from tests.conftest import shared_data
+
+    return str(shared_data("av2"))
+
+
+STAGES["import-av2"] = lambda d, out: ["import-av2", _av2_logs(), "--out", out, "--workers", "2"]
 
 
 @pytest.mark.slow

@@ -212,16 +212,6 @@ class Polyline:
             d_out[lo:lo + block] = np.sqrt(best)
         return s_out, d_out
 
-    def _brute(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Reference full scan (tests)."""
-        rel = p[:, None, :] - self.a[None]
-        f = np.clip((rel * self.seg[None]).sum(-1) / self.seg_len2[None], 0.0, 1.0)
-        foot = self.a[None] + f[..., None] * self.seg[None]
-        d2 = ((p[:, None, :] - foot) ** 2).sum(-1)
-        j = np.argmin(d2, axis=1)
-        r = np.arange(len(p))
-        return self.s0[j] + f[r, j] * self.seg_len[j], np.sqrt(d2[r, j])
-
     def _nearest_unique(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_nearest` over distinct points only (padded agent slots repeat one position many times)."""
         flat = p.reshape(-1, 2)

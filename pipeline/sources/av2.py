@@ -27,6 +27,7 @@ from typing import Any, Final
 
 import numpy as np
 
+from dawam_core.rotation import quat_wxyz_to_rotmat
 from pipeline.types import (
     LOG_DT_S,
     STATIC_TYPES,
@@ -55,7 +56,6 @@ __all__ = [
     "resample_polyline_xy",
     "track_velocities_mps",
     "yaw_from_rotation",
-    "rotation_from_quat_wxyz",
 ]
 
 
@@ -184,23 +184,6 @@ class CommandRule:
 
 # --------------------------------------------------------------------------------------------------------------------
 # Pure geometry (array in, array out)
-
-
-def rotation_from_quat_wxyz(q_wxyz: np.ndarray) -> np.ndarray:
-    """(N, 4) quaternions (w, x, y, z), any norm > 0 -> (N, 3, 3) rotation matrices."""
-    q = q_wxyz / np.linalg.norm(q_wxyz, axis=-1, keepdims=True)
-    w, x, y, z = q[..., 0], q[..., 1], q[..., 2], q[..., 3]
-    rot = np.empty(q.shape[:-1] + (3, 3))
-    rot[..., 0, 0] = 1 - 2 * (y * y + z * z)
-    rot[..., 0, 1] = 2 * (x * y - w * z)
-    rot[..., 0, 2] = 2 * (x * z + w * y)
-    rot[..., 1, 0] = 2 * (x * y + w * z)
-    rot[..., 1, 1] = 1 - 2 * (x * x + z * z)
-    rot[..., 1, 2] = 2 * (y * z - w * x)
-    rot[..., 2, 0] = 2 * (x * z - w * y)
-    rot[..., 2, 1] = 2 * (y * z + w * x)
-    rot[..., 2, 2] = 1 - 2 * (x * x + y * y)
-    return rot
 
 
 def yaw_from_rotation(rot: np.ndarray) -> np.ndarray:
@@ -417,8 +400,8 @@ def _read_agents(path: Path, pose_time_ns: np.ndarray, pose: np.ndarray, pose_pa
     box = _stack_pose(cols, path)
 
     row = _lookup_exact(pose_time_ns, cols["timestamp_ns"], pose_path, "annotation")
-    city_r_ego = rotation_from_quat_wxyz(pose[row, PoseField.QW : PoseField.QZ + 1])
-    ego_r_box = rotation_from_quat_wxyz(box[:, PoseField.QW : PoseField.QZ + 1])
+    city_r_ego = quat_wxyz_to_rotmat(pose[row, PoseField.QW : PoseField.QZ + 1])
+    ego_r_box = quat_wxyz_to_rotmat(box[:, PoseField.QW : PoseField.QZ + 1])
     center_city = np.einsum("nij,nj->ni", city_r_ego, box[:, PoseField.TX :]) + pose[row, PoseField.TX :]
     yaw_city = yaw_from_rotation(city_r_ego @ ego_r_box)
 
@@ -585,7 +568,7 @@ def _read_front_calibration(log_dir: Path, width: int, height: int) -> tuple[Cam
                              f"images are {width}x{height}")
     K = np.array([[intr["fx_px"], 0.0, intr["cx_px"]], [0.0, intr["fy_px"], intr["cy_px"]], [0.0, 0.0, 1.0]])
     ego_from_cam = np.eye(4)
-    ego_from_cam[:3, :3] = rotation_from_quat_wxyz(np.array([[extr[c] for c in _POSE_COLUMNS[:4]]]))[0]
+    ego_from_cam[:3, :3] = quat_wxyz_to_rotmat(np.array([[extr[c] for c in _POSE_COLUMNS[:4]]]))[0]
     ego_from_cam[:3, 3] = [extr["tx_m"], extr["ty_m"], extr["tz_m"]]
     dist = np.array([intr["k1"], intr["k2"], 0.0, 0.0, intr["k3"]], dtype=np.float64)
     cam = CameraInfo(width=width, height=height, K=K, ego_from_cam=ego_from_cam)
@@ -690,7 +673,7 @@ def import_av2_log(
     rows = _lookup_exact(table_ns, pose_time_ns, pose_path, "sweep")
     ego_pose = table_pose[rows]
     ego_xyz_m = ego_pose[:, PoseField.TX :].copy()
-    ego_yaw_rad = yaw_from_rotation(rotation_from_quat_wxyz(ego_pose[:, PoseField.QW : PoseField.QZ + 1]))
+    ego_yaw_rad = yaw_from_rotation(quat_wxyz_to_rotmat(ego_pose[:, PoseField.QW : PoseField.QZ + 1]))
     command = derive_driving_commands(pose_time_ns, ego_xyz_m[:, :2], ego_yaw_rad, command_rule)
 
     log = LogSegment(
