@@ -73,10 +73,11 @@ def main() -> None:
             key = name if w == cfg.model.plan_prior_weight else f"{name} (argmax s_hat)"
             table[key] = res.table["dawam"] | {"train_s": train_s}
             print(f"{key:<40} PDMS {table[key]['PDMS']:.1f}  (trained in {train_s:.0f} s)", flush=True)
-    cols = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
-    print(f"\n{'variant':<40}" + "".join(f"{c:>8}" for c in cols))
+    from pipeline.pdm.labels import REPORT_COLUMNS
+
+    print(f"\n{'variant':<40}" + "".join(f"{c:>8}" for c in REPORT_COLUMNS))
     for name, vals in table.items():
-        print(f"{name:<40}" + "".join(f"{vals[c]:>8.1f}" for c in cols))
+        print(f"{name:<40}" + "".join(f"{vals[c]:>8.1f}" for c in REPORT_COLUMNS))
     (out / "ablation.json").write_text(json.dumps(table, indent=2))
 
 
