@@ -31,6 +31,16 @@ class HelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
         return super()._get_help_string(action)
 
 
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with a hint where it trips users: a value starting with '-' (``--lateral-offsets-m -1.5,1.5``) is
+    read as another flag; written with '=' (``--lateral-offsets-m=-1.5,1.5``) it works."""
+
+    def error(self, message: str) -> None:  # type: ignore[override]
+        if "expected one argument" in message:
+            message += " (a value that starts with '-' must be attached with '=', e.g. --lateral-offsets-m=-1.5,1.5)"
+        super().error(message)
+
+
 def _os_error_line(e: OSError) -> str:
     """``OSError`` → "what: path" without Python's ``[Errno n]`` noise."""
     what = e.strerror or type(e).__name__

@@ -11,18 +11,19 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from dawam_core.cli import EXIT_OK, EXIT_PARTIAL, HelpFormatter, run_command
+from dawam_core.cli import EXIT_OK, EXIT_PARTIAL, ArgumentParser, HelpFormatter, run_command
 from dawam_core.config import add_config_args, load_config, overrides_from_args
 
 
-def _config_arg(p: argparse.ArgumentParser, table: str) -> None:
+def _config_arg(p: argparse.ArgumentParser, table: str, cls: type) -> None:
     p.add_argument("--config", type=Path, default=None,
                    help=f"TOML config file (keys at top level or in a [{table}] table); flags override it")
+    p.set_defaults(config_cls=cls, config_table=table)  # docs/cli.md lists the keys from these
 
 
 def _config_flags(p: argparse.ArgumentParser, table: str, cls: type) -> None:
     """``--config FILE.toml`` plus one flag per field of the stage's config dataclass."""
-    _config_arg(p, table)
+    _config_arg(p, table, cls)
     add_config_args(p, cls)
 
 
@@ -123,7 +124,7 @@ def _cmd_inspect(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="dawam-pipeline", description=__doc__,
+    ap = ArgumentParser(prog="dawam-pipeline", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, metavar="STAGE")
 
@@ -162,7 +163,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="assign logs whose file name matches GLOB to split NAME (repeatable, first match wins)")
     p.add_argument("--stride-s", type=float, default=None, help="seconds between scene t0s (default 0.5)")
     p.add_argument("--max-agents", type=int, default=None, help="agent slots per scene (default 128)")
-    _config_arg(p, "convert")
+    _config_arg(p, "convert", ConvertConfig)
     add_config_args(p, ConvertConfig, skip=("splits",))
     p.set_defaults(func=_cmd_convert)
 

@@ -19,10 +19,15 @@ sys.path.insert(0, str(ROOT))
 INTRO = """# Command-line reference
 
 Generated from the CLIs' own `--help` by `python scripts/gen_cli_docs.py` (a test keeps it current). Every stage
-also reads a TOML file via `--config`: its keys are the flags' names with underscores (`--stride-s` → `stride_s`),
-either at the top level or in the stage's table (`[convert]`, `[label]`, `[mine]`, ...); flags override the file and
-unknown keys are rejected with the list of valid ones. `dawam train` takes the nested `TrainConfig` (tables `[model]`,
-`[loss]`, `[data]`, `[optim]`), listed at the end.
+also reads a TOML file via `--config`, at the top level or in the stage's table (`[convert]`, `[label]`, `[mine]`,
+...): its keys are listed under each stage (nested tables too, such as convert's `[scenes]`: in a `[convert]` file,
+`[convert.scenes]` with `stride_s = 0.5`). Flags override the file and unknown keys are rejected with the list of
+valid ones. Inputs, `--out` and the flags not listed as keys (e.g. synth's `--logs`, `--seed`) are command-line only.
+`dawam train` takes the nested `TrainConfig` (tables `[model]`, `[loss]`, `[data]`, `[optim]`), listed at the end.
+
+Exit codes: 0 every input was used; 1 the run finished but rejected some inputs (listed on stderr and in the
+manifest) or produced nothing; 2 the command could not run (bad arguments or config, unreadable or mismatched input,
+file-system error); 130 interrupted. Errors are one line; `DAWAM_DEBUG=1` shows the traceback.
 
 The usual order: `synth` or `import-av2` (or your own layout-v1 logs) → `convert` → `build-bank` → `label` → `mine` →
 `inspect` → `dawam train` → `dawam eval` / `dawam plan`; `dawam demo` chains them all.
@@ -67,8 +72,13 @@ def render() -> str:
                                 ("dawam", dawam_parser(), "dawam")):
         sub = next(a for a in parser._actions if isinstance(a, argparse._SubParsersAction))
         out.append(f"\n## `{title}`\n")
-        for name in sub.choices:
+        for name, sp in sub.choices.items():
             out.append(f"\n### `{prog} {name}`\n\n```text\n{_help(parser, [name]).rstrip()}\n```\n")
+            cls, table = sp._defaults.get("config_cls"), sp._defaults.get("config_table")
+            if cls is not None:
+                out.append(f"TOML keys (`--config`, top level or `[{table}]`):\n\n| key | default | meaning |\n"
+                           "|---|---|---|")
+                out += _config_table(cls)
     out.append("\n## `TrainConfig` keys (`dawam train --config`, `--set KEY=VALUE`)\n")
     out.append("| key | default | meaning |\n|---|---|---|")
     out += _config_table(TrainConfig)

@@ -271,7 +271,7 @@ def _pyarrow_feather() -> Any:
         import pyarrow.feather as feather
     except ImportError as e:  # pragma: no cover - depends on the environment
         raise Av2ImportError(
-            "reading Argoverse 2 Feather tables needs pyarrow: pip install 'dawam[av2]'"
+            "reading Argoverse 2 Feather tables needs pyarrow: pip install -e '.[av2]' in the checkout"
         ) from e
     return feather
 
