@@ -61,7 +61,7 @@ def main() -> None:
         t0 = time.perf_counter()
         trainer = Trainer(tiny_cpu(**sets), log=lambda *a: None)
         trainer.fit()
-        from dawam.cli import load_run
+        from dawam.run import load_run
 
         model, cfg, v = load_run(out / name, "best")
         train_s = time.perf_counter() - t0

@@ -8,18 +8,25 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 from typing import Any
 
-from dawam_core.cli import HelpFormatter, run_command
+from dawam.run import load_run
+from dawam_core.cli import ArgumentParser, HelpFormatter, run_command
+from dawam_core.config import ConfigError
+
+__all__ = ["build_parser", "main"]
 
 
 def _cmd_train(args: argparse.Namespace) -> int:
     from dawam.recipes import build_train_config
     from dawam.trainer import train
 
+    if args.out is not None and args.out.exists() and not args.out.is_dir():
+        raise ConfigError(f"--out {args.out}: exists and is not a directory")
     extra: dict[str, Any] = {}
     data = {k: str(v) for k, v in (("shards", args.shards), ("vocab", args.vocab), ("labels", args.labels),
                                    ("negatives", args.negatives)) if v is not None}
@@ -31,52 +38,34 @@ def _cmd_train(args: argparse.Namespace) -> int:
         extra["optim"] = {"max_steps": args.max_steps}
     cfg = build_train_config(args.recipe, args.config, args.set, extra)
     result = train(cfg, resume="latest" if args.resume else None)
-    print(f"train: finished at step {result['step']}, best validation PDMS "
-          f"{result['best_val_PDMS'] if result['best_val_PDMS'] is not None else 'n/a'} -> {cfg.out_dir}")
+    best = result["best_val_PDMS"]
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 reports
+        print(f"train: finished at step {result['step']}, best validation PDMS "
+              f"{f'{best:.2f}' if best is not None else 'n/a'} -> {cfg.out_dir}")
     return 0
 
 
-def load_run(run_dir: Path, which: str = "best", device: str = "cpu") -> tuple[Any, Any, Any]:
-    """(model, TrainConfig, vocab) of a run's checkpoint (``best``, ``latest`` or a step)."""
-    from bank.io import load_vocab
-    from dawam.checkpoint import load_checkpoint, resolve
-    from dawam.config import TrainConfig
-    from dawam.model.dawam import DAWAM
-    from dawam_core.config import from_dict
-
-    path = resolve(run_dir, which)
-    state, _, meta = load_checkpoint(path, with_train_state=False)
-    cfg = from_dict(TrainConfig, meta["config"])
-    vocab = load_vocab(cfg.data.vocab)
-    model = DAWAM(cfg.model, vocab)
-    model.load_inference_state_dict(state)
-    model.to(device).eval()
-    return model, cfg, vocab
-
-
 def _cmd_eval(args: argparse.Namespace) -> int:
+    from dawam.data import open_label_table
     from dawam.evaluate import evaluate
-    from dawam_core.io import atomic_write_json, atomic_write_text
+    from dawam_core.io import atomic_write_json, atomic_write_text, sha256_file
 
     model, cfg, vocab = load_run(args.run, args.checkpoint, args.device)
+    shards = (args.shards or Path(cfg.data.shards)).resolve()
     label_table = None
-    if cfg.data.labels and not args.no_label_table:
-        from pipeline.formats.labels import LabelTable
-
+    if cfg.data.labels and not args.no_label_table and shards == Path(cfg.data.shards).resolve():
         try:
-            label_table = LabelTable(cfg.data.labels)
-        except FileNotFoundError:
+            label_table = open_label_table(cfg.data.labels, shards, sha256_file(cfg.data.vocab))
+        except FileNotFoundError:  # the label directory moved away: the oracle baseline is scored instead
             label_table = None
-    shards = args.shards or Path(cfg.data.shards)
     res = evaluate(model, shards, args.split, vocab, image_hw=cfg.model.image_hw,
                    num_candidates=args.num_candidates, device=args.device, max_scenes=args.max_scenes,
-                   label_table=label_table if Path(shards) == Path(cfg.data.shards) else None)
+                   label_table=label_table)
     out = args.out or (Path(args.run) / f"eval_{args.split}")
-    out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "per_scene.csv", res.csv_text())
     atomic_write_json(out / "table.json", {"table": res.table, "num_scenes": res.num_scenes,
                                            "plan_latency_ms": res.plan_latency_ms, "split": args.split,
-                                           "shards": str(shards), "run": str(args.run)})
+                                           "shards": str(shards), "run": str(Path(args.run).resolve())})
     print(res.format_table())
     print(f"eval: per-scene CSV and table -> {out}")
     return 0
@@ -88,12 +77,16 @@ def _cmd_plan(args: argparse.Namespace) -> int:
     from dawam.evaluate import batch_inputs
     from pipeline.formats.shard import SceneDataset
 
-    model, cfg, _ = load_run(args.run, args.checkpoint, args.device)
     shard_dir, _, idx = args.scene.rpartition(":")
-    if not shard_dir or not idx.isdigit():
-        raise ValueError(f"--scene {args.scene!r}: expected SHARD_DIR:INDEX")
+    if not idx.isdigit():
+        raise ValueError(f"--scene {args.scene!r}: expected SHARD_DIR:INDEX (or :INDEX for the run's shards)")
+    model, cfg, _ = load_run(args.run, args.checkpoint, args.device)
     ds = SceneDataset(shard_dir or cfg.data.shards)
-    obs = ds.observation(int(idx))
+    i = int(idx)
+    if i >= len(ds):
+        raise IndexError(f"--scene {args.scene}: scene index {i} out of range (split has {len(ds)} scenes, "
+                         f"0..{len(ds) - 1}, in {ds.shard_dir})")
+    obs = ds.observation(i)
     inp = batch_inputs([obs], cfg.model.image_hw).to(args.device)
     model.plan(inp, k=args.num_candidates)  # warm-up
     t0 = time.perf_counter()
@@ -123,14 +116,15 @@ def _cmd_plan(args: argparse.Namespace) -> int:
 def _cmd_demo(args: argparse.Namespace) -> int:
     from dawam.demo import run_demo
 
-    run_demo(args.out, scale=args.scale, workers=args.workers)
+    run_demo(args.out, scale=args.scale, workers=args.workers, dawam_cli=main)
     return 0
 
 
 def build_parser() -> argparse.ArgumentParser:
     from dawam.recipes import recipe_names
 
-    ap = argparse.ArgumentParser(prog="dawam", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = ArgumentParser(prog="dawam", description=__doc__,
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     def add(name: str, text: str) -> argparse.ArgumentParser:

@@ -16,12 +16,14 @@ import numpy as np
 import torch
 
 from dawam.features import decode_frame, observation_features
+from dawam_core.io import ArtifactError
 from pipeline.formats.shard import SceneDataset
+from pipeline.pdm.labels import LabelCol
 
 
 def label_columns(factors: tuple[str, ...]) -> tuple[str, ...]:
     """Model label columns: factors in model order, then the utility (PDMS)."""
-    return tuple(factors) + ("PDMS",)
+    return tuple(factors) + (LabelCol.PDMS.name,)
 
 
 def select_columns(labels: np.ndarray, have: list[str], want: tuple[str, ...], where: str = "") -> np.ndarray:
@@ -32,15 +34,36 @@ def select_columns(labels: np.ndarray, have: list[str], want: tuple[str, ...], w
     return labels[..., [have.index(w) for w in want]]
 
 
+def shard_name_hashes(shard_dir: str | Path) -> dict[str, str]:
+    """``{shard file name: shard_sha256}`` from a shard manifest: what the label and negative tables compare their
+    per-shard ``shard_sha256`` with (they key shards by file name)."""
+    from pipeline.stages.label import shard_hashes
+
+    return {Path(f).name: sha for f, sha in shard_hashes(Path(shard_dir)).items()}
+
+
+def open_label_table(labels: str | Path, shards: str | Path, vocab_sha256: str | None) -> Any:
+    """The label stage's table, checked against the vocabulary (sha256) and the shards (their manifest hashes)."""
+    from pipeline.formats.labels import LabelTable
+
+    return LabelTable(labels, vocab_sha256=vocab_sha256, shard_sha256=shard_name_hashes(shards))
+
+
 @dataclass(frozen=True)
 class DataPaths:
     shards: Path
     labels: Path | None = None
     negatives: Path | None = None
+    vocab_sha256: str | None = None  # sha256 of the vocabulary file: labels must have been computed for it
 
 
 class PlanningDataset(torch.utils.data.Dataset):
-    """One item per scene of ``split``; safe in multi-worker DataLoaders (files open lazily per worker)."""
+    """One item per scene of ``split``; safe in multi-worker DataLoaders (files open lazily per worker).
+
+    The label and negative tables are opened when the dataset is built, so a label directory of another stage,
+    labels of another vocabulary or of other shard versions, and scenes the tables do not cover fail before the
+    first step (one-line :class:`ArtifactError`); every label row is also checked for legal values when read.
+    """
 
     def __init__(self, paths: DataPaths, split: str | None, vocab: np.ndarray, *, image_hw: tuple[int, int],
                  factors: tuple[str, ...], max_negatives: int = 16, label_mode: str = "v1", cache: bool = False):
@@ -55,6 +78,18 @@ class PlanningDataset(torch.utils.data.Dataset):
         self.label_mode = label_mode
         self._labels: Any = None
         self._negatives: Any = None
+        ids = self.scenes.scene_ids
+        if paths.labels is not None:
+            self._labels = open_label_table(paths.labels, paths.shards, paths.vocab_sha256)
+            if self._labels.num_candidates != len(vocab):
+                raise ArtifactError(f"{paths.labels}: labels cover {self._labels.num_candidates} vocabulary entries, "
+                                    f"the vocabulary has {len(vocab)}")
+            _check_covered(ids, self._labels, paths.labels, split, "labelled", "label")
+        if paths.negatives is not None:
+            from pipeline.formats.negatives import NegativeTable
+
+            self._negatives = NegativeTable(paths.negatives, shard_sha256=shard_name_hashes(paths.shards))
+            _check_covered(ids, self._negatives, paths.negatives, split, "mined", "mine")
         # decoded samples kept per worker process (small datasets: the first epoch decodes, the rest reuse)
         self.cache = cache
         self._cache: dict[int, dict[str, torch.Tensor]] = {}
@@ -62,26 +97,13 @@ class PlanningDataset(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.scenes)
 
-    def _label_table(self) -> Any:
-        if self._labels is None and self.paths.labels is not None:
-            from pipeline.formats.labels import LabelTable
-
-            self._labels = LabelTable(self.paths.labels)
-        return self._labels
-
-    def _negative_table(self) -> Any:
-        if self._negatives is None and self.paths.negatives is not None:
-            from pipeline.formats.negatives import NegativeTable
-
-            self._negatives = NegativeTable(self.paths.negatives)
-        return self._negatives
-
     def vocab_labels(self, i: int, scene_id: str) -> np.ndarray:
-        """(K, F+1) labels of the vocabulary in scene ``i``, model column order."""
-        table = self._label_table()
-        if table is not None and scene_id in table:
+        """(K, F+1) labels of the vocabulary in scene ``i``, model column order (from the table, validated, or
+        computed online when no label directory was given)."""
+        table = self._labels
+        if table is not None:
             return select_columns(table.vocab_labels(scene_id), table.columns, self.columns, scene_id)
-        from pipeline.pdm import LabelCol, label_scenes
+        from pipeline.pdm import label_scenes
 
         vocab, _ = label_scenes([self.scenes[i]], self.vocab.astype(np.float64), self.label_mode)
         return select_columns(vocab[0], [c.name for c in LabelCol], self.columns, scene_id)
@@ -105,7 +127,7 @@ class PlanningDataset(torch.utils.data.Dataset):
         neg_poses = np.zeros((h, 8, 3), np.float32)
         neg_labels = np.zeros((h, len(self.columns)), np.float32)
         neg_valid = np.zeros(h, bool)
-        table = self._negative_table()
+        table = self._negatives
         if table is not None and h > 0:
             poses, labels, cols = table.get(obs.scene_id)
             n = min(h, len(poses))
@@ -117,3 +139,10 @@ class PlanningDataset(torch.utils.data.Dataset):
         out["neg_labels"] = torch.from_numpy(neg_labels)
         out["neg_valid"] = torch.from_numpy(neg_valid)
         return out
+
+
+def _check_covered(ids: list[str], table: Any, where: Path, split: str | None, done: str, stage: str) -> None:
+    missing = [sid for sid in ids if sid not in table]
+    if missing:
+        raise ArtifactError(f"{where}: {len(missing)} of {len(ids)} scenes of split {split!r} were not {done} "
+                            f"(first: {missing[0]!r}); run `dawam-pipeline {stage}` on the same shard directory")

@@ -1,6 +1,7 @@
 """``dawam demo``: the whole mission on embedded synthetic data, resumable, ending in an HTML report.
 
-Each step is the real CLI stage with its config written into ``DIR/configs/``; the demo only chains them. Every
+Each step is the real CLI stage with its config written into ``DIR/configs/``; the demo only chains them (the
+``dawam`` steps run through the ``main`` the caller passes in, ``dawam.cli.main``). Every
 stage resumes by itself, and ``DIR/demo_state.json`` records finished steps, so rerunning after an interruption
 continues where it stopped.
 """
@@ -72,9 +73,13 @@ def _run(argv: list[str], main: Callable[[list[str]], int]) -> None:
         raise RuntimeError(f"demo step failed (exit {rc}): {' '.join(argv)}")
 
 
-def run_demo(out: str | Path, scale: str = "tiny", workers: int = 0) -> dict[str, Any]:
-    from dawam.cli import main as dawam_main
+def run_demo(out: str | Path, scale: str = "tiny", workers: int = 0, *,
+             dawam_cli: Callable[[list[str]], int]) -> dict[str, Any]:
+    """Run every step; ``dawam_cli`` is the ``dawam`` command's ``main`` (``dawam.cli.main``), passed in by the CLI
+    so that this module does not import the CLI that imports it."""
     from pipeline.cli import main as pipe_main
+
+    dawam_main = dawam_cli
 
     if scale not in SCALES:
         raise ValueError(f"unknown scale {scale!r}; choose {sorted(SCALES)}")

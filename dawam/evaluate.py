@@ -17,9 +17,9 @@ import torch
 from dawam.batch import ModelInput
 from dawam.features import observation_features
 from pipeline.formats.shard import SceneDataset
+from pipeline.pdm.labels import REPORT_COLUMNS, LabelCol
 from pipeline.types import FUTURE_DT_S, FUTURE_POSES, EgoStatusCol, Observation
 
-TABLE_COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 METHODS = ("dawam", "constant_velocity", "expert", "oracle_vocab")
 
 
@@ -47,10 +47,10 @@ class EvalResult:
     plan_latency_ms: float = 0.0
 
     def format_table(self) -> str:
-        head = f"{'method':<20}" + "".join(f"{c:>8}" for c in TABLE_COLUMNS)
+        head = f"{'method':<20}" + "".join(f"{c:>8}" for c in REPORT_COLUMNS)
         lines = [head, "-" * len(head)]
         for m, vals in self.table.items():
-            lines.append(f"{m:<20}" + "".join(f"{vals[c]:>8.1f}" for c in TABLE_COLUMNS))
+            lines.append(f"{m:<20}" + "".join(f"{vals[c]:>8.1f}" for c in REPORT_COLUMNS))
         lines.append(f"({self.num_scenes} scenes; factors and PDMS ×100, mean over scenes)")
         return "\n".join(lines)
 
@@ -61,12 +61,6 @@ class EvalResult:
             w.writeheader()
             w.writerows(self.rows)
         return buf.getvalue()
-
-
-def _label_columns() -> dict[str, int]:
-    from pipeline.pdm import LabelCol
-
-    return {c.name: int(c) for c in LabelCol}
 
 
 @torch.no_grad()
@@ -81,11 +75,10 @@ def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | 
     n = len(ds) if max_scenes is None else min(len(ds), max_scenes)
     if n == 0:
         raise ValueError(f"{shard_dir}: no scenes in split {split!r}")
-    cols = _label_columns()
     methods = ("dawam",) if model is not None else ()
     if baselines:
         methods += METHODS[1:]
-    sums = {m: np.zeros(len(TABLE_COLUMNS)) for m in methods}
+    sums = {m: np.zeros(len(REPORT_COLUMNS)) for m in methods}
     rows: list[dict[str, Any]] = []
     plan_time, plan_count = 0.0, 0
     vocab64 = np.asarray(vocab, np.float64)
@@ -110,20 +103,20 @@ def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | 
                 trajs.append(np.asarray(scene.expert_future, np.float64))
                 if label_table is not None and scene.scene_id in label_table:
                     vl = label_table.vocab_labels(scene.scene_id)
-                    best = int(np.argmax(vl[:, label_table.columns.index("PDMS")]))
+                    best = int(np.argmax(vl[:, label_table.columns.index(LabelCol.PDMS.name)]))
                 else:
                     vl = score(ctx, vocab64).matrix(np.float64)
-                    best = int(np.argmax(vl[:, cols["PDMS"]]))
+                    best = int(np.argmax(vl[:, LabelCol.PDMS]))
                 trajs.append(vocab64[best])
             lab = score(ctx, np.stack(trajs)).matrix(np.float64)
             row: dict[str, Any] = {"scene_id": scene.scene_id}
             for m, vals in zip(methods, lab):
-                picked = np.array([vals[cols[c]] for c in TABLE_COLUMNS])
+                picked = np.array([vals[LabelCol[c]] for c in REPORT_COLUMNS])
                 sums[m] += picked
-                for c, v in zip(TABLE_COLUMNS, picked):
+                for c, v in zip(REPORT_COLUMNS, picked):
                     row[f"{m}.{c}"] = round(float(v), 6)
             rows.append(row)
     ds.close()
-    table = {m: {c: float(100.0 * v / n) for c, v in zip(TABLE_COLUMNS, sums[m])} for m in methods}
+    table = {m: {c: float(100.0 * v / n) for c, v in zip(REPORT_COLUMNS, sums[m])} for m in methods}
     return EvalResult(table=table, rows=rows, num_scenes=n,
                       plan_latency_ms=1000.0 * plan_time / max(plan_count, 1))

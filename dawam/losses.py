@@ -23,7 +23,7 @@ from typing import Literal
 import torch
 import torch.nn.functional as F
 
-from dawam.batch import ModelInput, TrainTargets
+from dawam.batch import TrainTargets
 from dawam_core.config import field_help
 
 
@@ -257,15 +257,3 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
     terms["matched_frac"] = (expert_index >= 0).float().mean().detach()
     return terms
 
-
-def training_step(model: torch.nn.Module, inp: ModelInput, targets: TrainTargets, cfg: LossConfig
-                  ) -> tuple[object, dict[str, torch.Tensor]]:
-    """Expert matching -> model forward (target branch on) -> losses. ``model`` is a DAWAM (or a DDP wrapper)."""
-    core = getattr(model, "module", model)
-    mcfg = core.cfg
-    idx = match_expert(targets.candidates, targets.expert, targets.candidate_valid, targets.is_negative,
-                       cfg.expert_match)
-    out = model(inp, targets.candidates, targets.candidate_valid, future_frame=targets.future_frame,
-                expert_index=idx)
-    vocab = core.proposal.vocabulary if core.proposal is not None else None
-    return out, compute_losses(out, targets, cfg, mcfg.factors, mcfg.continuous_factors, idx, vocab)

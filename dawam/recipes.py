@@ -5,10 +5,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
-import tomllib
-
 from dawam.config import TrainConfig
-from dawam_core.config import ConfigError, from_dict, load_toml
+from dawam_core.config import ConfigError, from_dict, load_toml, merge, nest, parse_set
 
 RECIPE_DIR = Path(__file__).parent / "recipes"
 
@@ -24,35 +22,6 @@ def recipe_path(name: str) -> Path:
     return p
 
 
-def _merge(base: dict[str, Any], over: dict[str, Any]) -> dict[str, Any]:
-    out = dict(base)
-    for k, v in over.items():
-        if isinstance(v, dict) and isinstance(out.get(k), dict):
-            out[k] = _merge(out[k], v)
-        else:
-            out[k] = v
-    return out
-
-
-def parse_set(items: list[str]) -> dict[str, Any]:
-    """``a.b=value`` overrides → nested dict; values parse as TOML (numbers, booleans, lists) else strings."""
-    out: dict[str, Any] = {}
-    for item in items:
-        if "=" not in item:
-            raise ConfigError(f"--set {item!r}: expected KEY=VALUE (e.g. optim.lr=1e-3)")
-        key, raw = item.split("=", 1)
-        try:
-            value = tomllib.loads(f"v = {raw}")["v"]
-        except tomllib.TOMLDecodeError:
-            value = raw
-        node = out
-        parts = key.strip().split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = value
-    return out
-
-
 def build_train_config(recipe: str | None = None, config: Path | None = None, sets: list[str] | None = None,
                        extra: dict[str, Any] | None = None) -> TrainConfig:
     """recipe TOML, then the user's TOML, then ``extra`` (CLI flags), then ``--set`` overrides."""
@@ -60,25 +29,19 @@ def build_train_config(recipe: str | None = None, config: Path | None = None, se
     if recipe:
         data = load_toml(recipe_path(recipe))
     if config:
-        data = _merge(data, load_toml(config))
+        config = Path(config)
+        if config.is_dir():
+            raise ConfigError(f"--config {config}: is a directory, expected a TOML file")
+        data = merge(data, load_toml(config))
     if extra:
-        data = _merge(data, extra)
+        data = merge(data, extra)
     if sets:
-        data = _merge(data, parse_set(sets))
+        data = merge(data, parse_set(sets))
     return from_dict(TrainConfig, data)
 
 
 def tiny_cpu(**sets: Any) -> TrainConfig:
-    """The ``tiny`` recipe as a Python function (tests use it with small overrides)."""
-    return build_train_config("tiny", extra=_nest(sets))
+    """The ``tiny`` recipe as a Python function (tests use it with small overrides): keys are dotted
+    (``**{"optim.lr": 1e-3}``) or use ``__`` for the dots (``optim__lr=1e-3``)."""
+    return build_train_config("tiny", extra=nest({k.replace("__", "."): v for k, v in sets.items()}))
 
-
-def _nest(flat: dict[str, Any]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in flat.items():
-        node = out
-        parts = k.split("__") if "__" in k else k.split(".")
-        for p in parts[:-1]:
-            node = node.setdefault(p, {})
-        node[parts[-1]] = v
-    return out

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from dawam_core.io import atomic_write_text
+from pipeline.pdm.labels import REPORT_COLUMNS
 
 COLOURS_BGR = {"dawam": (40, 40, 220), "expert": (40, 160, 40), "constant_velocity": (0, 140, 255)}
 
@@ -70,8 +71,8 @@ def plan_pictures(out: Path, pictures_dir: Path, count: int = 4) -> list[str]:
     """BEV PNGs of planned vs expert vs constant velocity on the first test scenes."""
     import cv2
 
-    from dawam.cli import load_run
     from dawam.evaluate import batch_inputs, constant_velocity_trajectory
+    from dawam.run import load_run
     from pipeline.formats.shard import SceneDataset
     from pipeline.render.bev import render_bev
 
@@ -117,13 +118,15 @@ def write_report(out: str | Path) -> Path:
         if k in ncount:
             rows.append([f"mining: {k.replace('_', ' ')}", ncount[k]])
     if "per_kind" in ncount:
-        rows.append(["mining: negatives by failure kind", ", ".join(f"{k}: {v}" for k, v in ncount["per_kind"].items())])
+        per_kind = ", ".join(f"{k}: {v}" for k, v in ncount["per_kind"].items())
+        rows.append(["mining: negatives by failure kind", per_kind])
     sections.append("<h2>Dataset</h2>" + _table_html(rows, ["", ""]))
 
     table = _read_json(out / "eval" / "table.json")
     if table:
-        cols = ["NC", "DAC", "EP", "TTC", "C", "PDMS"]
         from dawam.evaluate import METHODS
+
+        cols = list(REPORT_COLUMNS)
 
         order = [m for m in METHODS if m in table["table"]] + [m for m in table["table"] if m not in METHODS]
         trs = [[m] + [f"{table['table'][m][c]:.1f}" for c in cols] for m in order]

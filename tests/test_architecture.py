@@ -1,4 +1,4 @@
-"""The layering is real: dawam_core ← bank ← pipeline ← dawam, no import cycles (lazy imports included), no shapely/GDAL."""
+"""The layering is real: dawam_core ← bank ← pipeline ← dawam, no import cycles (lazy ones too), no shapely/GDAL."""
 
 from __future__ import annotations
 

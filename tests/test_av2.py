@@ -16,7 +16,7 @@ from pipeline.types import OBJECT_TYPES, STATIC_TYPES, AgentCol, DrivingCommand,
 pa = pytest.importorskip("pyarrow", reason="pyarrow (the optional 'av2' extra) is not installed")
 import pyarrow.feather as feather  # noqa: E402
 
-from pipeline.sources.av2 import (
+from pipeline.sources.av2 import (  # noqa: E402  (after the pyarrow skip)
     AV2_CATEGORY_MAP,
     AV2_EGO,
     Av2CategoryWarning,
@@ -251,7 +251,7 @@ def test_missing_pyarrow_gives_install_hint(synth_log, monkeypatch):
     d, _ = synth_log
     monkeypatch.setitem(sys.modules, "pyarrow", None)
     monkeypatch.setitem(sys.modules, "pyarrow.feather", None)
-    with pytest.raises(Av2ImportError, match=r"pip install 'dawam\[av2\]'"):
+    with pytest.raises(Av2ImportError, match=r"pip install -e '\.\[av2\]' in the checkout"):
         import_av2_log(d, render_camera=False)
 
 

@@ -3,13 +3,12 @@
 from __future__ import annotations
 
 import json
-import sys
 
 import numpy as np
 import pytest
 import torch
 
-from bank import augment, io, kmeans, retrieval, schema
+from bank import augment, kmeans, retrieval, schema
 from bank.io import BankFormatError, load_bank, load_vocab, write_bank, write_vocab
 from bank.kmeans import build_vocabulary, coverage
 from bank.retrieval import DISTANCES, Retriever, pairwise_distance

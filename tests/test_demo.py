@@ -7,6 +7,7 @@ import json
 import numpy as np
 import pytest
 
+from dawam.cli import main as dawam_main
 from dawam.demo import run_demo
 from dawam.evaluate import METHODS
 
@@ -14,11 +15,11 @@ from dawam.evaluate import METHODS
 @pytest.mark.slow
 def test_demo_ci_scale(tmp_path):
     out = tmp_path / "demo"
-    res = run_demo(out, scale="ci")
+    res = run_demo(out, scale="ci", dawam_cli=dawam_main)
     man = {name: json.loads((out / name / "manifest.json").read_text())
            for name in ("logs", "shards", "bank", "labels", "negatives", "run")}
     conv = man["shards"]["counts"]
-    assert man["logs"]["counts"]["written"] + man["logs"]["counts"].get("skipped", 0) == conv["logs"] == 4
+    assert man["logs"]["counts"]["logs"] == conv["logs"] == 4
     assert conv["logs_converted"] == 4 and conv["scenes"] > 0
     assert set(conv["scenes_by_split"]) == {"train", "val", "test"}
     # the bank holds every train expert (plus augmented copies); labels cover every scene of every split
@@ -43,5 +44,5 @@ def test_demo_ci_scale(tmp_path):
     # rerunning resumes: nothing is redone
     state = json.loads((out / "demo_state.json").read_text())
     assert len(state["done"]) == 8
-    run_demo(out, scale="ci")
+    run_demo(out, scale="ci", dawam_cli=dawam_main)
     assert json.loads((out / "shards" / "manifest.json").read_text())["shards"] == man["shards"]["shards"]

@@ -9,7 +9,8 @@ import pytest
 import torch
 
 from dawam.batch import ModelInput, TrainTargets
-from dawam.losses import LossConfig, compute_losses, match_expert, training_step
+from dawam.config import TrainConfig
+from dawam.losses import LossConfig, compute_losses, match_expert
 from dawam.model import DAWAM, CheckpointError, load_vjepa_checkpoint, tiny_model_config, vitl_model_config
 from dawam.model.ema import ema_momentum, ema_pairs, ema_update_
 from dawam.model.lora import LoRALinear, inject_lora, load_lora_state_dict, lora_state_dict, mark_only_lora_trainable
@@ -22,8 +23,14 @@ from dawam.model.vit import (
     rope_chunk_dim,
     rope_cos_sin,
 )
+from dawam.trainer import TrainForward, forward_losses
 
 POSE_SCALE = torch.tensor([10.0, 3.0, 0.2])
+
+
+def training_step(model, inp, targets, loss_cfg):
+    """The trainer's forward path (dawam.trainer) on given candidates: (ModelOutput, loss terms)."""
+    return forward_losses(TrainForward(model, TrainConfig(loss=loss_cfg)), inp, targets=targets)
 
 
 def make_batch(cfg, b=2, n=6, v=32, n_neg=2, seed=0):

@@ -40,6 +40,7 @@ def test_resume_gives_identical_losses(data_dir, tmp_path):
     assert again.step == 3
     again.fit()
     b = _losses(tmp_path / "part")
+    assert (tmp_path / "full" / "metrics.jsonl").read_bytes() == (tmp_path / "part" / "metrics.jsonl").read_bytes()
     assert len(a) == 6 and len(b) == 6
     np.testing.assert_allclose(a, b, rtol=0, atol=0)
     assert (tmp_path / "full" / "best.json").exists()

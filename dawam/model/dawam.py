@@ -12,7 +12,7 @@ Training with the model's own proposals, one encoder pass::
     prop = model.propose(enc, cfg.num_candidates)        # indices into the vocabulary, for label look-up
     out = model.score(enc, candidates, valid, future_frame=f, expert_index=i_exp)
 
-See :func:`dawam.losses.training_step` for matching + forward + losses in one call.
+Training (proposals, labels, negatives, expert matching, losses) is :func:`dawam.trainer.forward_losses`.
 """
 
 from __future__ import annotations
