@@ -13,9 +13,9 @@ from typing import Final
 
 import numpy as np
 
-from dawam_core.io import ArtifactError, inside
-from dawam_core.manifest import read_manifest
-from pipeline.pdm.labels import LabelCol, check_columns, check_label_values
+from dawam_core.io import ArtifactError
+from pipeline.formats.per_shard import read_per_shard_manifest, shard_entries
+from pipeline.pdm.labels import LabelCol, check_label_values
 
 LABEL_FORMAT_VERSION: Final[int] = 2  # 2: manifest links every shard's labels to the shard's sha256
 
@@ -47,15 +47,8 @@ class LabelTable:
     def __init__(self, label_dir: str | Path, *, vocab_sha256: str | None = None,
                  shard_sha256: dict[str, str] | None = None):
         self.label_dir = Path(label_dir)
-        man = read_manifest(self.label_dir, stage="label")
-        where = str(self.label_dir / "manifest.json")
-        if man.get("label_format_version") != LABEL_FORMAT_VERSION:
-            raise LabelFormatError(f"{where}: label_format_version {man.get('label_format_version')} is not "
-                                   f"{LABEL_FORMAT_VERSION}; re-run label with this version of the toolkit")
-        try:
-            check_columns(man.get("columns", []), where)
-        except ValueError as e:
-            raise LabelFormatError(str(e)) from None
+        man, where = read_per_shard_manifest(self.label_dir, stage="label", version_key="label_format_version",
+                                             version=LABEL_FORMAT_VERSION, error=LabelFormatError)
         self.columns: list[str] = list(man["columns"])
         self.vocab_sha256: str = str(man.get("vocab_sha256", ""))
         if vocab_sha256 is not None and self.vocab_sha256 != vocab_sha256:
@@ -70,28 +63,13 @@ class LabelTable:
         self._vocab: list[np.ndarray] = []
         self._expert: list[np.ndarray] = []
         self._files: list[Path] = []
-        for si, e in enumerate(man.get("shards", [])):
-            at = f"{where}: shards[{si}]"
-            try:
-                ids = e["scene_ids"]
-                vocab_file = inside(self.label_dir, e["vocab_file"], "vocab_file")
-                expert_file = inside(self.label_dir, e["expert_file"], "expert_file")
-            except (KeyError, TypeError, ArtifactError) as err:
-                raise LabelFormatError(f"{at}: {err}") from None
-            if shard_sha256 is not None:
-                log = Path(e.get("shard", "")).name
-                want = shard_sha256.get(log)
-                if want is not None and e.get("shard_sha256") != want:
-                    raise LabelFormatError(f"{at}: labels of {log} were computed on another version of that shard "
-                                           "(shard_sha256 differs from the shard manifest); re-run label")
+        for si, _, ids, (vocab_file, expert_file) in shard_entries(
+                man, where, self.label_dir, ("vocab_file", "expert_file"), shard_sha256, LabelFormatError, "label"):
             n = len(ids)
             self._vocab.append(_open(vocab_file, (n, self.num_candidates, len(LabelCol)), where))
             self._expert.append(_open(expert_file, (n, len(LabelCol)), where))
             self._files.append(vocab_file)
-            for r, sid in enumerate(ids):
-                if sid in self._by_scene:
-                    raise LabelFormatError(f"{at}: scene id {sid!r} is labelled twice")
-                self._by_scene[sid] = (si, r)
+            self._by_scene.update((sid, (si, r)) for r, sid in enumerate(ids))
 
     def __contains__(self, scene_id: str) -> bool:
         return scene_id in self._by_scene

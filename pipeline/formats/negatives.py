@@ -12,10 +12,10 @@ from typing import Any, Final
 
 import numpy as np
 
-from dawam_core.io import ArtifactError, inside
-from dawam_core.manifest import read_manifest
+from dawam_core.io import ArtifactError
+from pipeline.formats.per_shard import read_per_shard_manifest, shard_entries
 from pipeline.mining import FAILURE_NAMES, SceneNegatives
-from pipeline.pdm.labels import LabelCol, check_columns, check_label_values
+from pipeline.pdm.labels import LabelCol, check_label_values
 from pipeline.types import FUTURE_POSES, Scene
 
 MINE_FORMAT_VERSION: Final[int] = 2  # 2: validated reader, deterministic npz bytes
@@ -131,38 +131,18 @@ class NegativeTable:
 
     def __init__(self, neg_dir: str | Path, *, shard_sha256: dict[str, str] | None = None):
         self.neg_dir = Path(neg_dir)
-        man = read_manifest(self.neg_dir, stage="mine")
-        where = str(self.neg_dir / "manifest.json")
-        if man.get("mine_format_version") != MINE_FORMAT_VERSION:
-            raise NegativesFormatError(f"{where}: mine_format_version {man.get('mine_format_version')} is not "
-                                       f"{MINE_FORMAT_VERSION}; re-run mine with this version of the toolkit")
-        try:
-            check_columns(man.get("columns", []), where)
-        except ValueError as e:
-            raise NegativesFormatError(str(e)) from None
+        man, where = read_per_shard_manifest(self.neg_dir, stage="mine", version_key="mine_format_version",
+                                             version=MINE_FORMAT_VERSION, error=NegativesFormatError)
         self.columns: list[str] = list(man["columns"])
         self.manifest = man
         self._files: list[Path] = []
         self._ids: list[list[str]] = []
         self._by_scene: dict[str, tuple[int, int]] = {}
-        for si, e in enumerate(man.get("shards", [])):
-            at = f"{where}: shards[{si}]"
-            try:
-                ids = list(e["scene_ids"])
-                self._files.append(inside(self.neg_dir, e["neg_file"], "neg_file"))
-            except (KeyError, TypeError, ArtifactError) as err:
-                raise NegativesFormatError(f"{at}: {err}") from None
-            if shard_sha256 is not None:
-                log = Path(e.get("shard", "")).name
-                want = shard_sha256.get(log)
-                if want is not None and e.get("shard_sha256") != want:
-                    raise NegativesFormatError(f"{at}: negatives of {log} were mined on another version of that "
-                                               "shard (shard_sha256 differs from the shard manifest); re-run mine")
+        for si, _, ids, (neg_file,) in shard_entries(man, where, self.neg_dir, ("neg_file",), shard_sha256,
+                                                      NegativesFormatError, "mine"):
+            self._files.append(neg_file)
             self._ids.append(ids)
-            for r, sid in enumerate(ids):
-                if sid in self._by_scene:
-                    raise NegativesFormatError(f"{at}: scene id {sid!r} is listed twice")
-                self._by_scene[sid] = (si, r)
+            self._by_scene.update((sid, (si, r)) for r, sid in enumerate(ids))
         self._cache: dict[int, dict[str, np.ndarray]] = {}
         self._pid = os.getpid()
 
