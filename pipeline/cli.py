@@ -57,6 +57,14 @@ def _cmd_import_av2(args: argparse.Namespace) -> int:
     return _exit(man, man["counts"]["logs_written"])
 
 
+def _cmd_import_navsim(args: argparse.Namespace) -> int:
+    from pipeline.stages.import_navsim import ImportNavsimConfig, run_import_navsim
+
+    man = run_import_navsim(args.logs, args.maps, args.out, sensor_blobs=args.sensor_blobs, filter_path=args.filter,
+                            cfg=_load(ImportNavsimConfig, args, "import_navsim"))
+    return _exit(man, man["counts"]["logs_written"])
+
+
 def _cmd_convert(args: argparse.Namespace) -> int:
     from pipeline.stages.convert import ConvertConfig, run_convert
 
@@ -152,6 +160,20 @@ def build_parser() -> argparse.ArgumentParser:
 
     _config_flags(p, "import_av2", ImportAv2Config)
     p.set_defaults(func=_cmd_import_av2)
+
+    # import-navsim
+    p = add("import-navsim", "Convert NAVSIM / OpenScene logs (+ nuPlan maps, CAM_F0 blobs) into layout-v1 MCAP logs.")
+    p.add_argument("--logs", type=Path, required=True, help="navsim_logs/<split> folder of .pkl logs (or one .pkl)")
+    p.add_argument("--sensor-blobs", type=Path, default=None,
+                   help="sensor_blobs/<split> folder (CAM_F0 frames); without it the logs get no camera")
+    p.add_argument("--maps", type=Path, required=True, help="nuPlan maps root ($NUPLAN_MAPS_ROOT)")
+    p.add_argument("--filter", type=Path, default=None,
+                   help="NAVSIM scene-filter YAML (or a .txt of tokens): which logs and scenes to import")
+    p.add_argument("--out", type=Path, required=True, help="output directory for the .mcap logs")
+    from pipeline.stages.import_navsim import ImportNavsimConfig
+
+    _config_flags(p, "import_navsim", ImportNavsimConfig)
+    p.set_defaults(func=_cmd_import_navsim)
 
     # convert
     from pipeline.stages.convert import ConvertConfig
