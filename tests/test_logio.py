@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import io
+import struct
 import time
+import zlib
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -522,3 +524,141 @@ def test_collects_every_problem_up_to_cap(tmp_path: Path) -> None:
     assert len(err.problems) == layout.MAX_PROBLEMS
     assert f"and {err.total - layout.MAX_PROBLEMS} more" in str(err)
     assert_problem(err, path, "/tf", int(log.pose_time_ns[7]), "NaN/inf")
+
+
+# ------------------------------------------------------------------------------------------------ sane bounds
+
+
+def test_pose_at_1e300_m(tmp_path: Path) -> None:
+    log = make_log(seconds=1.0)
+    xyz = log.ego_xyz_m.copy()
+    xyz[4, 0] = 1e300
+    with pytest.raises(ValueError, match="ego position beyond 1e\\+07 m"):
+        write_log(log.replace(ego_xyz_m=xyz), tmp_path / "refused.mcap")
+    path = _write_bad(tmp_path, log.replace(ego_xyz_m=xyz))
+    err = _problems(path)
+    assert_problem(err, path, "/tf", int(log.pose_time_ns[4]),
+                   "map->base_link position [1e+300,", "is beyond the sane bound |x|, |y|, |z| <= 1e+07 m")
+    assert err.total == 1
+
+
+def test_absurd_boxes_and_velocities(tmp_path: Path) -> None:
+    log = make_log(seconds=1.0)
+    st = log.agents.state.copy()
+    fs = log.agents.frame_start
+    st[fs[1], AgentCol.CY] = -2e7
+    st[fs[2], AgentCol.LENGTH] = 500.0
+    st[fs[3], AgentCol.VX] = 1e4
+    path = _write_bad(tmp_path, log.replace(agents=AgentFrames(**{**log.agents.__dict__, "state": st})))
+    err = _problems(path)
+    t = log.agents.time_ns
+    assert_problem(err, path, "/markers/annotations", int(t[1]), "vehicle-3f2a", "box centre", "sane bound")
+    assert_problem(err, path, "/markers/annotations", int(t[2]), "box size", "plausible 100 m")
+    assert_problem(err, path, "/markers/annotations", int(t[3]), "velocity", "|vx|, |vy| <= 200 m/s")
+    assert err.total == 3
+
+
+def test_map_points_and_ego_dimensions_bounded(tmp_path: Path, good) -> None:
+    log, src = good
+    bad_lane = Lane("far", left_xy=np.array([[0.0, 1.0], [3e7, 1.0]]), right_xy=np.array([[0.0, -1.0], [1.0, -1.0]]),
+                    center_xy=np.array([[0.0, 0.0], [1.0, 0.0]]))
+    path = _write_bad(tmp_path, log.replace(map=MapData(drivable=log.map.drivable, lanes=(*log.map.lanes, bad_lane),
+                                                        crosswalks=log.map.crosswalks)))
+    err = _problems(path)
+    assert_problem(err, path, "/map/lanes", int(log.pose_time_ns[0]), "lane 'lane/far' left", "sane bound")
+    path = rewrite(src, tmp_path / "ego.mcap", metadata=lambda md: {**md, "ego_length_m": "1e300"})
+    err = _problems(path)
+    assert_problem(err, path, "metadata dawam.log_info", None, "ego_length_m='1e300'", "plausible 100 m")
+
+
+def test_zero_quaternion_box(tmp_path: Path, good) -> None:
+    log, src = good
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    t_bad = int(log.agents.time_ns[3])
+
+    def zero(topic: str, t: int, data: bytes) -> bytes:
+        if topic == "/markers/annotations" and t == t_bad:
+            msg = SceneUpdate.FromString(data)
+            o = msg.entities[0].cubes[0].pose.orientation
+            o.x = o.y = o.z = o.w = 0.0
+            return msg.SerializeToString()
+        return data
+
+    path = rewrite(src, tmp_path / "q.mcap", edit=zero)
+    err = _problems(path)
+    assert_problem(err, path, "/markers/annotations", t_bad, "vehicle-3f2a", "not a unit quaternion")
+    assert err.total == 1
+
+
+def test_lane_id_with_comma_is_refused(tmp_path: Path, good) -> None:
+    log, src = good
+    from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
+
+    def comma(topic: str, t: int, data: bytes) -> bytes:
+        if topic == "/map/lanes":
+            msg = SceneUpdate.FromString(data)
+            msg.entities[0].id = "lane/a,b"
+            return msg.SerializeToString()
+        return data
+
+    path = rewrite(src, tmp_path / "comma.mcap", edit=comma)
+    assert_problem(_problems(path), path, "/map/lanes", int(log.pose_time_ns[0]), "'lane/a,b'", "comma")
+
+
+# ------------------------------------------------------------------------------------------------ timestamps
+
+
+@pytest.mark.parametrize("topic", ["/tf", "/markers/annotations", "/cam_front/image_rect_compressed",
+                                   "/planning/driving_command", "/map/lanes"])
+def test_header_timestamp_must_equal_log_time(tmp_path: Path, good, topic: str) -> None:
+    log, src = good
+    at = int(log.pose_time_ns[0 if topic == "/map/lanes" else 5])  # every one of these topics has a message there
+
+    def shift(tp: str, t: int) -> int:  # that message 1 ns later; its header stamp stays
+        return t + 1 if tp == topic and t == at else t
+
+    path = rewrite(src, tmp_path / "stamp.mcap", retime=shift)
+    err = _problems(path)
+    assert_problem(err, path, topic, at + 1, "header timestamp", "differs from log_time")
+    assert err.total == 1  # one message, one problem
+
+
+def test_unset_header_timestamp_is_not_checked(tmp_path: Path, good) -> None:
+    log, src = good
+    from foxglove_schemas_protobuf.FrameTransform_pb2 import FrameTransform
+
+    def unset(topic: str, t: int, data: bytes) -> bytes:
+        if topic == "/tf":
+            msg = FrameTransform.FromString(data)
+            msg.ClearField("timestamp")
+            return msg.SerializeToString()
+        return data
+
+    assert_logs_equal(log, read_log(rewrite(src, tmp_path / "unset.mcap", edit=unset)))
+
+
+# ------------------------------------------------------------------------------------------------ integrity
+
+
+def test_metadata_byte_damage_is_detected(tmp_path: Path, good) -> None:
+    """The data-section CRC covers the metadata record (chunk CRCs do not): a changed letter in the map name is an
+    error, never a log with another map name."""
+    _, src = good
+    raw = bytearray(src.read_bytes())
+    at = raw.index(b"test-town")
+    raw[at] ^= 0x01
+    path = tmp_path / "meta.mcap"
+    path.write_bytes(bytes(raw))
+    err = _problems(path)
+    assert len(err.problems) == 1 and "data section CRC mismatch" in str(err)
+
+
+def test_writer_computes_both_crcs(good) -> None:
+    _, src = good
+    raw = src.read_bytes()
+    footer = len(raw) - 8 - 29
+    summary_start, summary_crc = struct.unpack_from("<Q", raw, footer + 9)[0], struct.unpack_from("<I", raw,
+                                                                                                    footer + 25)[0]
+    data_crc = struct.unpack_from("<I", raw, summary_start - 4)[0]
+    assert raw[summary_start - 13] == 0x0F and summary_crc != 0 and data_crc == zlib.crc32(raw[:summary_start - 13])

@@ -31,6 +31,16 @@ COMMAND_SCHEMA_NAME: Final[str] = "dawam.DrivingCommand"
 WRITER_LIBRARY: Final[str] = f"dawam-logio layout-v{LAYOUT_VERSION}"  # fixed: no versions/times → stable bytes
 MAX_PROBLEMS: Final[int] = 50  # problems listed in a LogValidationError (the total is always counted)
 
+# Sanity bounds: values beyond them are damage or a producer bug, never data (reader and writer both refuse them).
+MAX_COORD_M: Final[float] = 1e7  # |x|, |y|, |z| of map-frame positions: ego, box centres, map points (covers UTM)
+MAX_BOX_SIZE_M: Final[float] = 100.0  # each box axis, and each ego dimension (|rear_axle_to_center_m| too)
+MAX_SPEED_MPS: Final[float] = 200.0  # |vx|, |vy| of an agent (720 km/h: no road user, but room for noisy tracks)
+MAX_EXTRINSIC_M: Final[float] = 100.0  # |x|, |y|, |z| of a camera's translation from base_link
+MAX_INTRINSIC: Final[float] = 1e7  # |K| entries (pixels)
+MAX_IMAGE_SIDE_PX: Final[int] = 65535  # image width and height (the JPEG limit)
+QUAT_NORM_TOL: Final[float] = 1e-3  # | |q| - 1 | of every orientation quaternion (foxglove quaternions are unit)
+MAX_LOG_TIME_NS: Final[int] = 2**63 - 1  # log times are int64 in a LogSegment
+
 MAP_FRAME: Final[str] = "map"
 EGO_FRAME: Final[str] = "base_link"
 

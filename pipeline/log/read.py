@@ -2,6 +2,31 @@
 
 Accepts protobuf or json message encodings and zstd/lz4/uncompressed chunks; raises
 :class:`~pipeline.log.validate.LogValidationError` listing every problem found (file, topic, log time, what).
+
+Nothing read from the file is trusted. Besides the rules of ``docs/log_format.md`` the reader checks:
+
+* **Integrity of every byte.** The footer (opcode, length, magic), the summary CRC and the data-section CRC of the
+  ``DataEnd`` record (which covers the header, every chunk record and the ``dawam.log_info`` metadata record) are
+  verified before anything is parsed; chunk CRCs are verified as chunks are read. A CRC of 0 means "not computed"
+  (allowed by MCAP; :func:`~pipeline.log.write.write_log` always computes both), so only files from other writers
+  can carry undetected damage, and only where they left a CRC out.
+* **Sane magnitudes** (constants in :mod:`pipeline.log.layout`): map-frame positions (ego pose, box centres, map
+  points) ``|x|, |y|, |z| <= MAX_COORD_M`` (1e7 m, enough for UTM); box sizes and ego dimensions in
+  ``(0, MAX_BOX_SIZE_M]`` (100 m; ``|rear_axle_to_center_m| <= 100 m``); agent velocities
+  ``|vx|, |vy| <= MAX_SPEED_MPS`` (200 m/s); camera extrinsic translation ``<= MAX_EXTRINSIC_M`` (100 m); ``K``
+  entries ``<= MAX_INTRINSIC`` with ``fx, fy > 0``; image sides ``<= 65535`` px; every orientation quaternion of
+  unit norm within ``QUAT_NORM_TOL`` (1e-3; a zero quaternion is not "identity"); log times within int64.
+* **Header timestamps equal log times.** Where the layout defines a header timestamp (``FrameTransform.timestamp``,
+  every ``SceneEntity.timestamp`` and ``SceneEntityDeletion.timestamp`` of a ``SceneUpdate``,
+  ``CompressedImage.timestamp``, ``CameraCalibration.timestamp``, the ``timestamp`` of ``dawam.DrivingCommand``)
+  and the message sets it, it must equal the message's ``log_time`` exactly (``sec, nsec`` = ``divmod(log_time,
+  1e9)``), else it is a problem at that message. The reader uses ``log_time``; a differing header stamp means the
+  producer and the reader disagree about when the data was valid, so it is an error, not a warning. An unset
+  timestamp is not checked (``/odom`` is not decoded, so not checked either).
+* **What it returns is writable.** Ids are non-empty and unique after their ``da/``, ``lane/``, ``cw/`` prefix is
+  removed, lane ids contain no comma, and the assembled :class:`~pipeline.types.LogSegment` passes
+  :func:`~pipeline.log.validate.check_log` (the writer's own checks): the reader never returns a log that
+  :func:`~pipeline.log.write.write_log` would refuse.
 """
 
 from __future__ import annotations
@@ -30,7 +55,15 @@ from pipeline.log.layout import (
     LOG_INFO_KEYS,
     LOG_INFO_NAME,
     MAP_FRAME,
+    MAX_BOX_SIZE_M,
+    MAX_COORD_M,
+    MAX_EXTRINSIC_M,
+    MAX_IMAGE_SIDE_PX,
+    MAX_INTRINSIC,
+    MAX_LOG_TIME_NS,
+    MAX_SPEED_MPS,
     METADATA_TOPIC,
+    QUAT_NORM_TOL,
     REQUIRED_TOPICS,
     TOPIC_ANNOTATIONS,
     TOPIC_CAMERA_INFO,
@@ -45,7 +78,7 @@ from pipeline.log.layout import (
     UNDECODED_TOPICS,
     JsonDecoderFactory,
 )
-from pipeline.log.validate import LogValidationError, Problems
+from pipeline.log.validate import LogValidationError, Problems, check_log
 from pipeline.types import (
     DRIVABLE_LAYERS,
     LAYOUT_VERSION,
@@ -74,6 +107,69 @@ class _Msg:
 def _finite_rows(values: np.ndarray) -> np.ndarray:
     """(N, C) → (N,) bool, True where every value of the row is finite."""
     return np.all(np.isfinite(values), axis=1) if values.size else np.ones(len(values), bool)
+
+
+_NS: Final[int] = 1_000_000_000
+
+
+def _beyond(values: np.ndarray, bound: float) -> np.ndarray:
+    """(N, C) → (N,) bool, True where some finite value exceeds ``bound`` in magnitude (NaN/inf are reported
+    separately)."""
+    with np.errstate(invalid="ignore"):
+        return np.any(np.abs(np.where(np.isfinite(values), values, 0.0)) > bound, axis=1) if values.size \
+            else np.zeros(len(values), bool)
+
+
+def _bad_quat(q: np.ndarray) -> np.ndarray:
+    """(N, 4) → (N,) bool, True where a finite quaternion is not of unit norm within :data:`QUAT_NORM_TOL`."""
+    if not q.size:
+        return np.zeros(len(q), bool)
+    with np.errstate(invalid="ignore", over="ignore"):
+        norm = np.sqrt(np.sum(np.where(np.isfinite(q), q, 0.0) ** 2, axis=1))
+    return np.isfinite(q).all(axis=1) & ~(np.abs(norm - 1.0) <= QUAT_NORM_TOL)
+
+
+def _stamp_differs(problems: Problems, topic: str, t: int, holder: Any, what: str = "") -> bool:
+    """Report a set header ``timestamp`` of ``holder`` that differs from the message's log time."""
+    if not holder.HasField("timestamp"):
+        return False
+    ts = holder.timestamp
+    if (ts.seconds, ts.nanos) == divmod(t, _NS):
+        return False
+    problems.add(topic, t, f"{what}header timestamp {ts.seconds} s {ts.nanos} ns differs from log_time (the "
+                           "layout requires them equal)")
+    return True
+
+
+def _check_entity_stamps(problems: Problems, topic: str, msg: _Msg) -> None:
+    """One problem per SceneUpdate whose entities or deletions carry a timestamp other than its log time."""
+    for ent in msg.decoded.entities:
+        if _stamp_differs(problems, topic, msg.log_time_ns, ent, f"entity {ent.id!r}: "):
+            return
+    for d in msg.decoded.deletions:
+        if _stamp_differs(problems, topic, msg.log_time_ns, d, "deletion: "):
+            return
+
+
+def _check_command_stamp(problems: Problems, m: _Msg) -> None:
+    ts = m.decoded.get("timestamp") if isinstance(m.decoded, dict) else None
+    if ts is None:
+        return
+    sec, nsec = (ts.get("sec"), ts.get("nsec")) if isinstance(ts, dict) else (None, None)
+    if not all(isinstance(v, int) and not isinstance(v, bool) for v in (sec, nsec)):
+        problems.add(TOPIC_COMMAND, m.log_time_ns, f"timestamp {ts!r} must be {{sec, nsec}} integers")
+    elif (sec, nsec) != divmod(m.log_time_ns, _NS):
+        problems.add(TOPIC_COMMAND, m.log_time_ns, f"header timestamp {sec} s {nsec} ns differs from log_time (the "
+                                                   "layout requires them equal)")
+
+
+def _check_ids(problems: Problems, topic: str, t: int, ent_id: str, pid: str, seen: set[str]) -> None:
+    """Map ids: non-empty, unique after the prefix is removed (``seen`` holds the stripped ids)."""
+    if not pid:
+        problems.add(topic, t, f"entity {ent_id!r}: empty id")
+    elif pid in seen:
+        problems.add(topic, t, f"entity {ent_id!r}: id {pid!r} is not unique once its prefix is removed")
+    seen.add(pid)
 
 
 def _check_order(problems: Problems, topic: str, times_ns: np.ndarray, what: str = "") -> None:
@@ -110,12 +206,18 @@ def _check_line_pose(problems: Problems, topic: str, t: int, ent_id: str, line: 
 def _read_polygons(problems: Problems, topic: str, msg: _Msg, prefix: str, default_layer: str,
                    allowed_layers: Sequence[str]) -> tuple[MapPolygon, ...]:
     t = msg.log_time_ns
+    _check_entity_stamps(problems, topic, msg)
     out = []
     seen: set[str] = set()
+    stripped: set[str] = set()
     for ent in msg.decoded.entities:
-        if ent.id in seen:
+        dup = ent.id in seen
+        if dup:
             problems.add(topic, t, f"duplicate entity id {ent.id!r}")
         seen.add(ent.id)
+        pid = ent.id[len(prefix):] if ent.id.startswith(prefix) else ent.id
+        if not dup:
+            _check_ids(problems, topic, t, ent.id, pid, stripped)
         if not ent.lines:
             problems.add(topic, t, f"entity {ent.id!r} has no line primitive")
             continue
@@ -125,22 +227,33 @@ def _read_polygons(problems: Problems, topic: str, msg: _Msg, prefix: str, defau
             problems.add(topic, t, f"polygon {ent.id!r} has {xy.shape[0]} vertices (needs >= 3)")
         if not np.all(np.isfinite(xy)):
             problems.add(topic, t, f"polygon {ent.id!r} has NaN/inf vertices")
+        elif _beyond(xy, MAX_COORD_M).any():
+            problems.add(topic, t, f"polygon {ent.id!r} has vertices beyond the sane bound |x|, |y| <= "
+                                   f"{MAX_COORD_M:g} m")
         layer = _meta(ent).get("layer", default_layer)
         if layer not in allowed_layers:
             problems.add(topic, t, f"polygon {ent.id!r} has layer {layer!r}, expected one of {list(allowed_layers)}")
-        pid = ent.id[len(prefix):] if ent.id.startswith(prefix) else ent.id
         out.append(MapPolygon(poly_id=pid, xy=xy, layer=layer))
     return tuple(out)
 
 
 def _read_lanes(problems: Problems, msg: _Msg) -> tuple[Lane, ...]:
     topic, t = TOPIC_LANES, msg.log_time_ns
+    _check_entity_stamps(problems, topic, msg)
     out = []
     seen: set[str] = set()
+    stripped: set[str] = set()
     for ent in msg.decoded.entities:
-        if ent.id in seen:
+        dup = ent.id in seen
+        if dup:
             problems.add(topic, t, f"duplicate entity id {ent.id!r}")
         seen.add(ent.id)
+        lane_id = ent.id[len("lane/"):] if ent.id.startswith("lane/") else ent.id
+        if not dup:
+            _check_ids(problems, topic, t, ent.id, lane_id, stripped)
+        if "," in lane_id:
+            problems.add(topic, t, f"lane {ent.id!r}: lane ids must not contain a comma (successor lists are "
+                                   "comma-separated)")
         if len(ent.lines) < 3:
             problems.add(topic, t, f"lane {ent.id!r} has {len(ent.lines)} lines (needs [left, right, centerline])")
             continue
@@ -152,6 +265,9 @@ def _read_lanes(problems: Problems, msg: _Msg) -> tuple[Lane, ...]:
                 problems.add(topic, t, f"lane {ent.id!r} {name} has {xy.shape[0]} points (needs >= 2)")
             if not np.all(np.isfinite(xy)):
                 problems.add(topic, t, f"lane {ent.id!r} {name} has NaN/inf points")
+            elif _beyond(xy, MAX_COORD_M).any():
+                problems.add(topic, t, f"lane {ent.id!r} {name} has points beyond the sane bound |x|, |y| <= "
+                                       f"{MAX_COORD_M:g} m")
             lines.append(xy)
         md = _meta(ent)
 
@@ -159,7 +275,7 @@ def _read_lanes(problems: Problems, msg: _Msg) -> tuple[Lane, ...]:
             return tuple(s for s in md.get(key, "").split(",") if s)
 
         out.append(Lane(
-            lane_id=ent.id[len("lane/"):] if ent.id.startswith("lane/") else ent.id,
+            lane_id=lane_id,
             left_xy=lines[0], right_xy=lines[1], center_xy=lines[2],
             is_intersection=md.get("is_intersection", "0").strip().lower() in ("1", "true"),
             predecessors=ids("predecessors"), successors=ids("successors"),
@@ -177,9 +293,12 @@ def _read_agents(problems: Problems, msgs: list[_Msg]) -> AgentFrames:
     for m in msgs:
         n = 0
         seen: set[str] = set()
+        _check_entity_stamps(problems, topic, m)
         for ent in m.decoded.entities:
             if ent.id in seen:
                 problems.add(topic, m.log_time_ns, f"duplicate entity id {ent.id!r}")
+            elif not ent.id:
+                problems.add(topic, m.log_time_ns, "entity with an empty id (track ids must be non-empty)")
             seen.add(ent.id)
             if not ent.cubes:
                 problems.add(topic, m.log_time_ns, f"entity {ent.id!r} has no cube primitive")
@@ -202,19 +321,35 @@ def _read_agents(problems: Problems, msgs: list[_Msg]) -> AgentFrames:
         except ValueError:
             problems.add(topic, row_t[r], f"agent {ids[r]!r}: velocity metadata vx={vx!r} vy={vy!r} is not a number")
     given = np.array([(a != "", b != "") for a, b in vel_txt], bool).reshape(len(rows), 2)
-    for r in np.flatnonzero(~_finite_rows(raw)).tolist():
+    finite = _finite_rows(raw)
+    for r in np.flatnonzero(~finite).tolist():
         problems.add(topic, row_t[r], f"agent {ids[r]!r}: NaN/inf in box pose or size")
+    for r in np.flatnonzero(_beyond(raw[:, 0:3], MAX_COORD_M)).tolist():
+        problems.add(topic, row_t[r], f"agent {ids[r]!r}: box centre {raw[r, 0:3].tolist()} is beyond the sane bound "
+                                      f"|x|, |y|, |z| <= {MAX_COORD_M:g} m")
+    bad_q = _bad_quat(raw[:, 3:7])
+    for r in np.flatnonzero(bad_q).tolist():
+        problems.add(topic, row_t[r], f"agent {ids[r]!r}: box orientation {raw[r, 3:7].tolist()} is not a unit "
+                                      "quaternion")
     for r in np.flatnonzero(np.any(raw[:, 7:10] <= 0, axis=1)).tolist():
         problems.add(topic, row_t[r], f"agent {ids[r]!r}: box size {raw[r, 7:10].tolist()} must be > 0")
+    for r in np.flatnonzero(_beyond(raw[:, 7:10], MAX_BOX_SIZE_M)).tolist():
+        problems.add(topic, row_t[r], f"agent {ids[r]!r}: box size {raw[r, 7:10].tolist()} is beyond the plausible "
+                                      f"{MAX_BOX_SIZE_M:g} m")
     for r in np.flatnonzero(np.any(given & ~np.isfinite(vel), axis=1)).tolist():
         problems.add(topic, row_t[r], f"agent {ids[r]!r}: NaN/inf velocity {vel[r].tolist()} (leave vx/vy empty "
                                       "when unknown)")
+    for r in np.flatnonzero(_beyond(vel, MAX_SPEED_MPS)).tolist():
+        problems.add(topic, row_t[r], f"agent {ids[r]!r}: velocity {vel[r].tolist()} is beyond the sane bound "
+                                      f"|vx|, |vy| <= {MAX_SPEED_MPS:g} m/s")
     for r in [i for i, c in enumerate(cats) if c not in OBJECT_TYPES]:
         problems.add(topic, row_t[r], f"agent {ids[r]!r}: unknown category {cats[r]!r} (allowed: "
                                       f"{list(OBJECT_TYPES)})")
     state = np.empty((len(rows), len(AgentCol)), np.float64)
     state[:, AgentCol.CX:AgentCol.CZ + 1] = raw[:, 0:3]
-    state[:, AgentCol.YAW] = quat_xyzw_to_yaw(raw[:, 3:7])
+    quat = raw[:, 3:7].copy()
+    quat[~finite | bad_q] = (0.0, 0.0, 0.0, 1.0)  # reported above; keeps the yaw conversion from raising
+    state[:, AgentCol.YAW] = quat_xyzw_to_yaw(quat)
     state[:, AgentCol.LENGTH:AgentCol.HEIGHT + 1] = raw[:, 7:10]
     state[:, AgentCol.VX:AgentCol.VY + 1] = vel
     return AgentFrames(
@@ -254,6 +389,8 @@ def _read_log_info(problems: Problems, infos: list[dict[str, str]]) -> dict[str,
         if not math.isfinite(val) or (val <= 0 and key != "rear_axle_to_center_m"):
             problems.add(topic, None, f"{key}={info[key]!r} must be finite" + ("" if key == "rear_axle_to_center_m"
                                                                                 else " and > 0"))
+        elif abs(val) > MAX_BOX_SIZE_M:
+            problems.add(topic, None, f"{key}={info[key]!r} is beyond the plausible {MAX_BOX_SIZE_M:g} m")
         ego[fld] = val
     origin = info.get("base_link_origin", "rear_axle")
     if origin not in BASE_LINK_ORIGINS:
@@ -295,15 +432,19 @@ def read_log(path: str | Path, *, check_images: bool = True) -> LogSegment:
     last: tuple[str, int] | None = None
     factories = [ProtobufDecoderFactory(), JsonDecoderFactory()]
     try:
-        _check_summary_crc(raw)
+        _check_file_crcs(raw)
         reader = make_reader(io.BytesIO(raw), validate_crcs=True, decoder_factories=factories)
         decoders: dict[int, Callable[[bytes], Any] | None] = {}
         for schema, channel, message in reader.iter_messages(log_time_order=False):
             topic, t = channel.topic, message.log_time
-            last = (topic, t)
             accepted = TOPIC_SCHEMAS.get(topic)
             if accepted is None:
                 continue  # not part of the layout: ignored
+            if not 0 <= t <= MAX_LOG_TIME_NS:
+                problems.add(topic, None, f"log_time {t} ns is outside the int64 range")
+                unusable.add(topic)
+                continue
+            last = (topic, t)
             if channel.id not in decoders:
                 decoders[channel.id] = None
                 schema_name = schema.name if schema is not None else "<none>"
@@ -315,12 +456,17 @@ def read_log(path: str | Path, *, check_images: bool = True) -> LogSegment:
                     problems.add(topic, t, f"{COMMAND_SCHEMA_NAME} must be json-encoded, got "
                                            f"{channel.message_encoding!r}")
                 else:
-                    dec = next((d for fac in factories
-                                if (d := fac.decoder_for(channel.message_encoding, schema)) is not None), None)
+                    try:
+                        dec = next((d for fac in factories
+                                    if (d := fac.decoder_for(channel.message_encoding, schema)) is not None), None)
+                    except Exception as exc:  # noqa: BLE001 - a schema record whose data does not parse
+                        problems.add(topic, t, f"schema {schema_name!r} ({schema.encoding}) is unusable: "
+                                               f"{type(exc).__name__}: {exc}")
+                        dec = False
                     if dec is None:
                         problems.add(topic, t, f"no decoder for message encoding {channel.message_encoding!r} "
                                                f"with schema {schema_name!r} (use protobuf or json)")
-                    decoders[channel.id] = dec
+                    decoders[channel.id] = dec or None
             dec = decoders[channel.id]
             if dec is None:
                 unusable.add(topic)  # present, but a problem was reported (or it is not decoded by design)
@@ -355,15 +501,31 @@ _MCAP_MAGIC: Final[bytes] = b"\x89MCAP0\r\n"
 _FOOTER_LEN: Final[int] = 1 + 8 + 8 + 8 + 4  # opcode, record length, summary_start, summary_offset_start, crc
 
 
-def _check_summary_crc(raw: bytes) -> None:
-    """Verify the footer's summary CRC (the mcap reader trusts the summary without checking it)."""
-    if len(raw) < 2 * len(_MCAP_MAGIC) + _FOOTER_LEN or raw[-len(_MCAP_MAGIC):] != _MCAP_MAGIC:
+_DATA_END_LEN: Final[int] = 1 + 8 + 4  # opcode, record length, data_section_crc
+_OP_FOOTER: Final[int] = 0x02
+_OP_DATA_END: Final[int] = 0x0F
+
+
+def _check_file_crcs(raw: bytes) -> None:
+    """Verify the footer, the summary CRC and the data-section CRC before anything is parsed (the mcap reader checks
+    neither: it trusts the summary and never reads the ``DataEnd`` record when seeking). A CRC of 0 is "not
+    computed" (MCAP allows it) and skipped."""
+    if len(raw) < 2 * len(_MCAP_MAGIC) + _FOOTER_LEN + _DATA_END_LEN or raw[-len(_MCAP_MAGIC):] != _MCAP_MAGIC:
         raise ValueError("missing MCAP footer magic (file truncated?)")
     footer = len(raw) - len(_MCAP_MAGIC) - _FOOTER_LEN
+    if raw[footer] != _OP_FOOTER or struct.unpack_from("<Q", raw, footer + 1)[0] != _FOOTER_LEN - 9:
+        raise ValueError(f"no footer record at byte {footer}")
     summary_start, crc = struct.unpack_from("<Q", raw, footer + 9)[0], struct.unpack_from("<I", raw, footer + 25)[0]
-    if crc and summary_start:
-        if summary_start > footer or zlib.crc32(raw[summary_start:footer + 25]) != crc:
-            raise ValueError("summary section CRC mismatch")
+    if summary_start > footer or (summary_start and summary_start < len(_MCAP_MAGIC) + _DATA_END_LEN):
+        raise ValueError(f"footer summary_start {summary_start} is outside the file")
+    if crc and summary_start and zlib.crc32(raw[summary_start:footer + 25]) != crc:
+        raise ValueError("summary section CRC mismatch")
+    data_end = (summary_start or footer) - _DATA_END_LEN
+    if raw[data_end] != _OP_DATA_END or struct.unpack_from("<Q", raw, data_end + 1)[0] != 4:
+        raise ValueError(f"no DataEnd record at byte {data_end}, where the data section must end")
+    data_crc = struct.unpack_from("<I", raw, data_end + 9)[0]
+    if data_crc and zlib.crc32(memoryview(raw)[:data_end]) != data_crc:
+        raise ValueError("data section CRC mismatch (header, chunks or metadata damaged)")
 
 
 def _last_readable_message(raw: bytes) -> tuple[str, int] | None:
@@ -400,6 +562,8 @@ def _assemble(problems: Problems, by_topic: dict[str, list[_Msg]], infos: list[d
         per_child: dict[str, list[int]] = {}
         for m in by_topic.get(topic, []):
             for tf in _transforms(m.decoded):
+                _stamp_differs(problems, topic, m.log_time_ns, tf,
+                               f"transform {tf.parent_frame_id}->{tf.child_frame_id}: ")
                 tr, ro = tf.translation, tf.rotation
                 vals = (tr.x, tr.y, tr.z, ro.x, ro.y, ro.z, ro.w)
                 per_child.setdefault(f"{tf.parent_frame_id}->{tf.child_frame_id}", []).append(m.log_time_ns)
@@ -414,6 +578,12 @@ def _assemble(problems: Problems, by_topic: dict[str, list[_Msg]], infos: list[d
     pose = np.array(pose_raw, np.float64).reshape(len(pose_raw), 7)
     for i in np.flatnonzero(~_finite_rows(pose)).tolist():
         problems.add(TOPIC_TF, pose_time[i], f"NaN/inf in the {MAP_FRAME}->{EGO_FRAME} pose {pose[i].tolist()}")
+    for i in np.flatnonzero(_beyond(pose[:, 0:3], MAX_COORD_M)).tolist():
+        problems.add(TOPIC_TF, pose_time[i], f"{MAP_FRAME}->{EGO_FRAME} position {pose[i, 0:3].tolist()} is beyond "
+                                             f"the sane bound |x|, |y|, |z| <= {MAX_COORD_M:g} m")
+    for i in np.flatnonzero(_bad_quat(pose[:, 3:7])).tolist():
+        problems.add(TOPIC_TF, pose_time[i], f"{MAP_FRAME}->{EGO_FRAME} rotation {pose[i, 3:7].tolist()} is not a unit "
+                                             "quaternion")
     if by_topic.get(TOPIC_TF) and not len(pose_time):
         problems.add(TOPIC_TF, by_topic[TOPIC_TF][0].log_time_ns, f"no {MAP_FRAME}->{EGO_FRAME} transform")
 
@@ -444,6 +614,8 @@ def _assemble(problems: Problems, by_topic: dict[str, list[_Msg]], infos: list[d
     cmds = by_topic.get(TOPIC_COMMAND, [])
     cmd_time = np.array([m.log_time_ns for m in cmds], np.int64)
     _check_order(problems, TOPIC_COMMAND, cmd_time)
+    for m in cmds:
+        _check_command_stamp(problems, m)
     cmd_val = np.full(len(cmds), DrivingCommand.UNKNOWN, np.int8)
     sources = sorted({str(m.decoded.get("source", "route")) for m in cmds if isinstance(m.decoded, dict)})
     command_source = sources[0] if len(sources) == 1 else "route"
@@ -464,14 +636,19 @@ def _assemble(problems: Problems, by_topic: dict[str, list[_Msg]], infos: list[d
     camera, img_time, jpegs = _read_camera(problems, by_topic, extrinsic, pose_time, check_images)
 
     problems.raise_if_any()
-    return LogSegment(
+    log = LogSegment(
         log_id=meta["log_id"], dataset=meta["dataset"], pose_time_ns=pose_time,
         ego_xyz_m=pose[:, 0:3].copy(), ego_yaw_rad=quat_xyzw_to_yaw(pose[:, 3:7]),
         agents=agents, map=MapData(drivable=drivable, lanes=lanes, crosswalks=crosswalks),
         command_time_ns=cmd_time, command=cmd_val, command_source=command_source, camera=camera,
-        image_time_ns=img_time, image_jpeg=jpegs, ego=meta["ego"], map_name=meta["map_name"], base_link_origin=meta["base_link_origin"],
-        time_epoch=meta["time_epoch"], license=meta["license"], source=meta["source"],
+        image_time_ns=img_time, image_jpeg=jpegs, ego=meta["ego"], map_name=meta["map_name"],
+        base_link_origin=meta["base_link_origin"], time_epoch=meta["time_epoch"], license=meta["license"],
+        source=meta["source"],
     )
+    for issue in check_log(log):  # backstop: never return what write_log would refuse
+        problems.add("(layout)", None, f"the log as read would not be writable: {issue}")
+    problems.raise_if_any()
+    return log
 
 
 def _read_camera(problems: Problems, by_topic: dict[str, list[_Msg]],
@@ -486,6 +663,9 @@ def _read_camera(problems: Problems, by_topic: dict[str, list[_Msg]],
     _check_order(problems, TOPIC_IMAGE, img_time)
     _check_order(problems, TOPIC_CAMERA_INFO, np.array([m.log_time_ns for m in infos], np.int64))
     jpegs = tuple(bytes(m.decoded.data) for m in images)
+    for topic, msgs in ((TOPIC_IMAGE, images), (TOPIC_CAMERA_INFO, infos)):
+        for m in msgs:
+            _stamp_differs(problems, topic, m.log_time_ns, m.decoded)
     for m in images:
         fmt = m.decoded.format.strip().lower()
         if fmt not in ("jpeg", "jpg"):
@@ -508,8 +688,11 @@ def _read_camera(problems: Problems, by_topic: dict[str, list[_Msg]],
     if K.shape != (9,) or not np.all(np.isfinite(K)):
         problems.add(TOPIC_CAMERA_INFO, t, f"K must be 9 finite values, got {K.tolist()}")
         K = np.eye(3).ravel()
-    if c.width <= 0 or c.height <= 0:
-        problems.add(TOPIC_CAMERA_INFO, t, f"image size {c.width}x{c.height} must be > 0")
+    elif np.any(np.abs(K) > MAX_INTRINSIC) or not (K[0] > 0 and K[4] > 0):
+        problems.add(TOPIC_CAMERA_INFO, t, f"K {K.tolist()} must have fx, fy > 0 and entries within the sane bound "
+                                           f"{MAX_INTRINSIC:g}")
+    if not (0 < c.width <= MAX_IMAGE_SIDE_PX and 0 < c.height <= MAX_IMAGE_SIDE_PX):
+        problems.add(TOPIC_CAMERA_INFO, t, f"image size {c.width}x{c.height} must be in 1..{MAX_IMAGE_SIDE_PX}")
     if any(d != 0.0 for d in c.D):
         problems.add(TOPIC_CAMERA_INFO, t, f"distortion D={list(c.D)} must be zero (rectified images)")
     for m in infos[1:]:
@@ -529,8 +712,11 @@ def _read_camera(problems: Problems, by_topic: dict[str, list[_Msg]],
                                          f"{TOPIC_TF_STATIC} or {TOPIC_TF}")
     else:
         vals = np.array(ext[1], np.float64)
-        if not np.all(np.isfinite(vals)) or not np.linalg.norm(vals[3:]) > 0:
-            problems.add(TOPIC_TF_STATIC, ext[0], f"invalid {EGO_FRAME}->{c.frame_id} transform {vals.tolist()}")
+        if not np.all(np.isfinite(vals)) or _bad_quat(vals[None, 3:])[0] \
+                or _beyond(vals[None, :3], MAX_EXTRINSIC_M)[0]:
+            problems.add(TOPIC_TF_STATIC, ext[0], f"invalid {EGO_FRAME}->{c.frame_id} transform {vals.tolist()} "
+                                                  f"(needs finite values, a unit quaternion and a translation within "
+                                                  f"{MAX_EXTRINSIC_M:g} m)")
         else:
             ego_from_cam[:3, :3] = quat_xyzw_to_rotmat(vals[3:])
             ego_from_cam[:3, 3] = vals[:3]

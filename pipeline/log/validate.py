@@ -11,7 +11,17 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.log.layout import BASE_LINK_ORIGINS, COMMAND_SOURCES, MAX_PROBLEMS
+from pipeline.log.layout import (
+    BASE_LINK_ORIGINS,
+    COMMAND_SOURCES,
+    MAX_BOX_SIZE_M,
+    MAX_COORD_M,
+    MAX_EXTRINSIC_M,
+    MAX_IMAGE_SIDE_PX,
+    MAX_INTRINSIC,
+    MAX_PROBLEMS,
+    MAX_SPEED_MPS,
+)
 from pipeline.types import (
     DRIVABLE_LAYERS,
     LAYOUT_VERSION,
@@ -66,9 +76,9 @@ class Problems:
 
     def add(self, topic: str, log_time_ns: int | None, message: str) -> None:
         self.total += 1
-        if len(self.items) < MAX_PROBLEMS:
+        if len(self.items) < MAX_PROBLEMS:  # one line per problem, whatever text an exception carried
             self.items.append(LogProblem(self.file, topic, None if log_time_ns is None else int(log_time_ns),
-                                         message))
+                                         " ".join(message.split("\n"))))
 
     def raise_if_any(self) -> None:
         if self.total:
@@ -96,6 +106,8 @@ def check_log(log: LogSegment) -> list[str]:
                    f"({T}, 3) / ({T},)")
     elif not (np.all(np.isfinite(log.ego_xyz_m)) and np.all(np.isfinite(log.ego_yaw_rad))):
         bad.append("non-finite ego pose")
+    elif np.any(np.abs(log.ego_xyz_m) > MAX_COORD_M):
+        bad.append(f"ego position beyond {MAX_COORD_M:g} m")
     ag = log.agents
     increasing("agents.time_ns", ag.time_ns)
     if ag.num_frames == 0:
@@ -112,8 +124,15 @@ def check_log(log: LogSegment) -> list[str]:
             bad.append("non-finite agent box (centre, yaw or size)")
         if np.any(geom[:, AgentCol.LENGTH:] <= 0):
             bad.append("agent box sizes must be > 0")
+        with np.errstate(invalid="ignore"):
+            if np.any(np.abs(geom[:, AgentCol.CX:AgentCol.CZ + 1]) > MAX_COORD_M):
+                bad.append(f"agent box centre beyond {MAX_COORD_M:g} m")
+            if np.any(geom[:, AgentCol.LENGTH:] > MAX_BOX_SIZE_M):
+                bad.append(f"agent box size above {MAX_BOX_SIZE_M:g} m")
         if np.any(np.isinf(ag.state[:, AgentCol.VX:])):
             bad.append("infinite agent velocity (use NaN for unknown)")
+        elif np.any(np.abs(np.nan_to_num(ag.state[:, AgentCol.VX:])) > MAX_SPEED_MPS):
+            bad.append(f"agent velocity component above {MAX_SPEED_MPS:g} m/s")
         unknown = sorted(set(np.asarray(ag.category).tolist()) - set(OBJECT_TYPES))
         if unknown:
             bad.append(f"unknown agent categories {unknown} (allowed: {list(OBJECT_TYPES)})")
@@ -129,6 +148,10 @@ def check_log(log: LogSegment) -> list[str]:
             xy = np.asarray(p.xy)
             if xy.ndim != 2 or xy.shape[0] < 3 or xy.shape[1] != 2 or not np.all(np.isfinite(xy)):
                 bad.append(f"{kind} polygon {p.poly_id!r} needs >= 3 finite (x, y) vertices, got {xy.shape}")
+            elif np.any(np.abs(xy) > MAX_COORD_M):
+                bad.append(f"{kind} polygon {p.poly_id!r} has vertices beyond {MAX_COORD_M:g} m")
+            if not p.poly_id:
+                bad.append(f"empty {kind} polygon id")
         ids = [p.poly_id for p in polys]
         if len(set(ids)) != len(ids):
             bad.append(f"duplicate {kind} polygon ids")
@@ -145,6 +168,8 @@ def check_log(log: LogSegment) -> list[str]:
             xy = np.asarray(getattr(ln, name))
             if xy.ndim != 2 or xy.shape[0] < 2 or xy.shape[1] != 2 or not np.all(np.isfinite(xy)):
                 bad.append(f"lane {ln.lane_id!r} {name} needs >= 2 finite (x, y) points, got {xy.shape}")
+            elif np.any(np.abs(xy) > MAX_COORD_M):
+                bad.append(f"lane {ln.lane_id!r} {name} has points beyond {MAX_COORD_M:g} m")
     increasing("command_time_ns", log.command_time_ns)
     if log.command_source not in COMMAND_SOURCES:
         bad.append(f"command_source {log.command_source!r} must be one of {list(COMMAND_SOURCES)}")
@@ -160,15 +185,25 @@ def check_log(log: LogSegment) -> list[str]:
     if log.camera is not None:
         cam = log.camera
         R = np.asarray(cam.ego_from_cam, np.float64)[:3, :3]
-        if np.shape(cam.K) != (3, 3) or not np.all(np.isfinite(cam.K)):
-            bad.append("camera.K must be a finite (3, 3) matrix")
-        if np.shape(cam.ego_from_cam) != (4, 4) or not np.all(np.isfinite(cam.ego_from_cam)) or not np.allclose(
+        K = np.asarray(cam.K, np.float64)
+        if K.shape != (3, 3) or not np.all(np.isfinite(K)) or np.any(np.abs(K) > MAX_INTRINSIC) \
+                or not (K[0, 0] > 0 and K[1, 1] > 0):
+            bad.append(f"camera.K must be a finite (3, 3) matrix with fx, fy > 0 and entries within "
+                       f"{MAX_INTRINSIC:g}")
+        E = np.asarray(cam.ego_from_cam, np.float64)
+        if E.shape != (4, 4) or not np.all(np.isfinite(E)) or not np.allclose(
                 R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) <= 0:
             bad.append("camera.ego_from_cam must be a finite (4, 4) rigid transform")
-        if cam.width <= 0 or cam.height <= 0:
-            bad.append("camera width/height must be > 0")
+        elif np.any(np.abs(E[:3, 3]) > MAX_EXTRINSIC_M):
+            bad.append(f"camera.ego_from_cam translation beyond {MAX_EXTRINSIC_M:g} m")
+        if not (0 < cam.width <= MAX_IMAGE_SIDE_PX and 0 < cam.height <= MAX_IMAGE_SIDE_PX):
+            bad.append(f"camera width/height must be in 1..{MAX_IMAGE_SIDE_PX}")
     if log.base_link_origin not in BASE_LINK_ORIGINS:
         bad.append(f"base_link_origin {log.base_link_origin!r} must be one of {BASE_LINK_ORIGINS}")
+    for name, val in vars(log.ego).items():
+        lo = -MAX_BOX_SIZE_M if name == "rear_axle_to_center_m" else 0.0
+        if isinstance(val, bool) or not (isinstance(val, (int, float, np.number)) and lo < val <= MAX_BOX_SIZE_M):
+            bad.append(f"ego.{name} = {val!r} must be in ({lo:g}, {MAX_BOX_SIZE_M:g}] m")
     return bad
 
 

@@ -4,6 +4,7 @@ and byte-deterministically.
 
 from __future__ import annotations
 
+import inspect
 import json
 import math
 import os
@@ -217,6 +218,9 @@ def _encode_log(log: LogSegment) -> list[tuple[int, str, Any]]:
     return out
 
 
+_DATA_CRC: Final[dict[str, bool]] = (
+    {"enable_data_crcs": True} if "enable_data_crcs" in inspect.signature(McapWriter).parameters else {})
+
 # Channel registration order (fixed, so channel ids and bytes are stable).
 _WRITE_TOPICS: Final[tuple[str, ...]] = (
     TOPIC_TF_STATIC, TOPIC_TF, TOPIC_ODOM, TOPIC_DRIVABLE, TOPIC_LANES, TOPIC_CROSSWALKS, TOPIC_CAMERA_INFO,
@@ -253,7 +257,8 @@ def _write_log(log: LogSegment, path: Path, *, compression: str = "zstd",
     comp = {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[compression]
     present = {r[1] for r in records}
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        writer = McapWriter(f, compression=comp)
+        # Data-section CRC on: it is the only checksum over the metadata record (and the chunk record headers).
+        writer = McapWriter(f, compression=comp, **_DATA_CRC)
         writer.start(profile="", library=WRITER_LIBRARY)
         channels: dict[str, int] = {}
         schema_ids: dict[str, int] = {}
