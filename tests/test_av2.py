@@ -339,6 +339,47 @@ def test_front_camera_images_are_used(synth_log):
     assert abs(int(dec.mean()) - 6) <= 2  # the image at sweep 3 is image index 6
 
 
+def _write_front_calibration(d: Path, width: int, height: int, k: tuple[float, float, float]) -> None:
+    """``calibration/`` as AV2 publishes it for ring_front_center (intrinsics + ego-from-sensor pose)."""
+    cal = d / "calibration"
+    cal.mkdir(parents=True, exist_ok=True)
+    feather.write_feather(pa.table({
+        "sensor_name": ["ring_front_center"], "fx_px": [1776.04], "fy_px": [1776.04], "cx_px": [778.0],
+        "cy_px": [1013.5], "k1": [k[0]], "k2": [k[1]], "k3": [k[2]], "width_px": [width], "height_px": [height]}),
+        cal / "intrinsics.feather")
+    feather.write_feather(pa.table({
+        "sensor_name": ["ring_front_center"], "qw": [0.5], "qx": [-0.5], "qy": [0.5], "qz": [-0.5],
+        "tx_m": [1.635], "ty_m": [0.003], "tz_m": [1.398]}), cal / "egovehicle_SE3_sensor.feather")
+
+
+def test_rectified_av2_images_pass_through_unchanged(synth_log):
+    """AV2 images are already rectified: with AV2 intrinsics and non-zero k1..k3 the JPEG bytes are kept as they
+    are (a second cv2.undistort bent straight lines by ~11 px); undistortion stays an explicit choice."""
+    cv2 = pytest.importorskip("cv2")
+    d, truth = synth_log
+    w, h = 1550, 2048  # ring_front_center, portrait
+    _write_front_calibration(d, w, h, (-0.265, -0.045, 0.012))  # AV2-magnitude radial distortion
+    cam_dir = d / "sensors" / "cameras" / "ring_front_center"
+    cam_dir.mkdir(parents=True)
+    grid = np.full((h, w, 3), 255, np.uint8)
+    grid[::64] = 0
+    grid[:, ::64] = 0
+    files = []
+    for t in truth["sweep_ns"][:2]:
+        p = cam_dir / f"{int(t)}.jpg"
+        cv2.imwrite(str(p), grid)
+        files.append(p)
+    log = import_quiet(d)
+    assert log.camera is not None and (log.camera.width, log.camera.height) == (w, h)
+    np.testing.assert_allclose(log.camera.K[0, 0], 1776.04)
+    assert log.image_jpeg == tuple(p.read_bytes() for p in files)  # byte for byte: no second undistortion
+    # the explicit per-source choice still undistorts (and visibly changes the grid)
+    raw = import_quiet(d, undistort_images=True)
+    a = cv2.imdecode(np.frombuffer(log.image_jpeg[0], np.uint8), cv2.IMREAD_GRAYSCALE).astype(int)
+    b = cv2.imdecode(np.frombuffer(raw.image_jpeg[0], np.uint8), cv2.IMREAD_GRAYSCALE).astype(int)
+    assert np.mean(np.abs(a - b) > 64) > 0.05
+
+
 def test_sweep_without_annotations_keeps_10hz_poses(synth_log):
     d, truth = synth_log
     gone = int(truth["sweep_ns"][7])

@@ -65,7 +65,7 @@ def test_inspect_single_scene_png(mined, tmp_path):
     sid = scenes[0].obs.scene_id
     out = run_inspect(root / "neg", tmp_path / "one", InspectConfig(size_px=400), scene=sid)
     img = cv2.imread(out["files"][0])
-    assert img is not None and img.shape[0] == 400 and img.shape[1] > 400  # BEV + side panel
+    assert img is not None and img.shape[0] == 400 and img.shape[1] > 400  # BEV (cropped) + side panel
     assert out["negatives"] >= 1
     html = (tmp_path / "one" / f"{sid}.html").read_text()
     assert "collision" in html and "parked" in html
@@ -87,6 +87,12 @@ def test_inspect_gallery_and_summary(mined, tmp_path, capsys):
         assert chart is not None and chart.std() > 5
     thumbs = sorted((g / "thumbs").glob("*.jpg"))
     assert len(thumbs) == 3 and all(p.stat().st_size > 1000 for p in thumbs)
+    th = cv2.imread(str(thumbs[0]))
+    assert th.shape[0] == 320 and 0.6 * 320 - 1 <= th.shape[1] <= 320  # the BEV alone, not the whole picture shrunk
+    assert index.count("<table class=s>") == 3 and "PDMS" in index  # the factor table as HTML text
+    assert index.count("MCAP</a>") == 3 and len(list((g / "mcap").glob("*.mcap"))) == 3
+    page = next((g / "scenes").glob("*.html")).read_text()
+    assert "../mcap/" in page and "../index.html" in page
     assert len(list((g / "scenes").glob("*.png"))) == 3
     printed = capsys.readouterr().out
     assert "collision" in printed and "scenes with >= 1 negative" in printed
@@ -117,6 +123,127 @@ def test_inspect_mcap(mined, tmp_path):
     assert len(negs[0].entities) == out["negatives"] >= 1
 
 
+# ------------------------------------------------------------------------------------------------ what the labels saw
+
+
+def _hand_built(kind: str, offset_m: float = -0.8, agent_id: str = "parked"):
+    """The parked-car scene with one candidate scored by the labeler, as a negatives record of ``kind``
+    (``collision``: the labeler's collision step and agent; ``ttc``: its TTC step and no agent, as mining stores)."""
+    from pipeline.pdm import LabelCol, build_context, score
+
+    scene = cut_scenes(make_log())[0][0]
+    cand = shifted(offset_m)
+    ctx = build_context(scene.world, ego=scene.ego_spec)
+    lab = score(ctx, np.stack([cand, scene.expert_future.astype(np.float64)]))
+    m = lab.matrix(np.float32)
+    step = float(lab.collision_step[0] if kind == "collision" else lab.ttc_step[0])
+    assert np.isfinite(step)
+    agent = int(lab.collision_agent[0]) if kind == "collision" else -1
+    rec = {"poses": cand[None].astype(np.float32), "labels": m[:1], "dist_m": np.array([0.5], np.float32),
+           "failure": np.array([kind]), "failure_mask": np.zeros(1, np.int8),
+           "first_failure_s": np.array([0.1 * step], np.float32), "agent_index": np.array([agent], np.int32),
+           "agent_id": np.array([agent_id if agent >= 0 else ""]), "source": np.array(["bank"]),
+           "bank_index": np.array([7]), "bank_kind": np.zeros(1, np.int8),
+           "perturb_params": np.array([[0.0, 1.0, 0.0]], np.float32), "expert_labels": m[1],
+           "bank_candidates": np.int32(1), "perturb_candidates": np.int32(0)}
+    return scene, rec, [c.name for c in LabelCol], int(step)
+
+
+def _agent_box(scene, agent: int, frame: int) -> np.ndarray:
+    from pipeline.render.bev import box_corners_xy
+    from pipeline.types import SceneAgentCol as C
+
+    s = np.asarray(scene.world.agent_states, np.float64)[frame, agent]
+    return box_corners_xy(s[[C.CX, C.CY]], np.array(s[C.YAW]), np.array(s[C.LENGTH]), np.array(s[C.WIDTH]))
+
+
+def test_collision_footprint_is_the_simulated_ego_and_overlaps_the_agent():
+    """The drawn failure footprint is where the labels measured the collision: the LQR-tracked ego at the collision
+    step overlaps the colliding agent; the raw candidate pose is drawn faint beside it."""
+    from pipeline.render.inspection import _failure_poses, analyse_failures, boxes_overlap, render_scene_parts
+
+    scene, rec, columns, step = _hand_built("collision")
+    fail = analyse_failures(scene, rec)
+    assert fail.step[0] == step and fail.agent[0] == 0 and not fail.inferred[0] and fail.agent_id == ("parked",)
+    drawn = _failure_poses(rec, fail)
+    solid = [p for p, _, style in drawn if style == "solid"]
+    faint = [p for p, _, style in drawn if style == "faint"]
+    assert len(solid) == len(faint) == 1
+    np.testing.assert_allclose(solid[0], fail.states[0, step, :3])
+    agent = _agent_box(scene, 0, step)
+    assert boxes_overlap(ego_box_xy(solid[0], scene.ego_spec), agent)
+    assert not np.allclose(solid[0][:2], faint[0][:2], atol=0.05)  # the raw candidate is elsewhere
+    # in the picture: the collision colour lies inside the agent's box at the collision step
+    bev, _ = render_scene_parts(scene, rec, columns, size_px=600, range_m=40.0, with_camera=False, fail=fail)
+    from pipeline.render.inspection import _content_view
+
+    view = _content_view(scene, rec, fail, 600, 40.0)
+    mask = np.zeros(bev.shape[:2], np.uint8)
+    cv2.fillPoly(mask, [np.round(view.pixel_from_scene(agent)).astype(np.int32)], 1)
+    red = np.all(bev == np.array(FAILURE_BGR["collision"], np.uint8), axis=-1)
+    assert np.count_nonzero(red & (mask > 0)) > 3
+
+
+def test_ttc_negative_names_its_agent(tmp_path):
+    """A TTC negative (the labeler reports no agent) names the agent found at the TTC step, marked inferred."""
+    from pipeline.render.inspection import analyse_failures, scene_page, table_rows
+
+    scene, rec, columns, step = _hand_built("ttc", offset_m=-0.7)
+    fail = analyse_failures(scene, rec)
+    assert fail.agent[0] == 0 and fail.inferred[0] and fail.agent_id == ("parked",)
+    assert step <= fail.agent_frame[0] <= step + 9
+    rows = table_rows(rec, columns, fail)
+    assert rows[1]["agent"] == "parked (inferred)"
+    assert table_rows(rec, columns, fail, short_agents=True)[1]["agent"] == "a*"
+    assert "parked (inferred)" in scene_page(scene.scene_id, "x.png", rows)
+    from pipeline.render.bev import HIGHLIGHT_BGR
+    from pipeline.render.inspection import render_scene_parts
+
+    bev, _ = render_scene_parts(scene, rec, columns, size_px=400, range_m=40.0, with_camera=False, fail=fail)
+    assert np.any(np.all(bev == np.array(HIGHLIGHT_BGR, np.uint8), axis=-1))  # outlined
+
+
+def test_full_track_ids_and_distinct_highlight():
+    from pipeline.render.bev import _AGENT_BGR, HIGHLIGHT_BGR, scene_legend
+    from pipeline.render.inspection import analyse_failures, table_rows
+
+    long_id = "591c1c70-2f3e-3a6f-8a1b-5e0c2d9f7a41"
+    scene, rec, columns, _ = _hand_built("collision", agent_id=long_id)
+    rows = table_rows(rec, columns, analyse_failures(scene, rec))
+    assert rows[1]["agent"] == long_id  # never cut
+    assert HIGHLIGHT_BGR not in _AGENT_BGR.values() and HIGHLIGHT_BGR not in FAILURE_BGR.values()
+    names = [t for _, t, _ in scene_legend(scene, highlight=True)]
+    for want in ("ego at t0", "vehicle at t0", "agents at 1, 2, 3, 4 s", "involved agent", "crosswalk",
+                 "lane edges", "lane centerlines", "route centerline"):
+        assert any(want in n for n in names), want
+
+
+def test_fit_view_crops_to_content_and_keeps_the_ego():
+    from pipeline.render.bev import fit_view
+
+    v = fit_view(np.array([[0.0, 0.0], [10.0, 2.0]]), 400, 60.0, min_range_m=20.0, margin_m=2.0)
+    assert v.range_m == 20.0 and v.center_xy_m == (5.0, 1.0)
+    wide = fit_view(np.array([[-2.0, 0.0], [90.0, 0.0]]), 400, 60.0, margin_m=3.0,
+                    keep_xy=np.array([[-2.0, -1.0], [3.0, 1.0]]))
+    assert wide.range_m == 60.0 and wide.center_xy_m[0] - 30.0 <= -5.0  # the ego box + margin stays inside
+    narrow = fit_view(np.array([[0.0, -1.0], [40.0, 1.0]]), 400, 60.0, margin_m=2.0, min_aspect=0.6)
+    assert narrow.range_m == 44.0 and narrow.width_px == 240  # a straight road: narrower than tall, not empty
+    scene = cut_scenes(make_log())[0][0]
+    assert render_bev(scene, [], view=narrow, legend=False).shape == (400, 240, 3)
+
+
+def test_gallery_scene_choice_spreads_over_logs_and_time():
+    from pipeline.stages.inspect import _log_order, _round_robin, _spread_order
+
+    order = _spread_order(list(range(9)))
+    assert order[0] == 4 and set(order[:3]) == {4, 0, 8}
+    assert _round_robin([["a1", "a2", "a3"], ["b1"]]) == ["a1", "b1", "a2", "a3"]
+    sid = [f"log__{t}" for t in range(10)]  # t0s 0..9; kinds: collision at 0-5, ttc at 6-9
+    got = _log_order({"collision": sid[:6], "ttc": sid[6:]}, 4)
+    assert got[0] == "log__3" and got[1] == "log__9"  # kinds alternate, the second far in time from the first
+    assert len(got) == 4 and len(set(got)) == 4 and not {"log__2", "log__4"} & set(got[:3])
+
+
 # ------------------------------------------------------------------------------------------------ Argoverse
 
 
@@ -140,6 +267,22 @@ def test_mine_argoverse_logs(tmp_path):
     assert summ["scenes"] > 10
     assert summ["fraction_with_negatives"] > 0.5  # the issue: negatives in most scenes
     assert sum(summ["per_kind"].values()) == summ["negatives"]
+    # the gallery spreads over both logs, and every TTC negative names its (inferred) agent
+    index = (tmp_path / "gallery" / "index.html").read_text()
+    assert all(d.name in index for d in AV2_DIR.iterdir() if d.is_dir())
+    from pipeline.render.inspection import analyse_failures
+    from pipeline.stages.inspect import _Scenes
+
+    table = NegativeTable(tmp_path / "neg")
+    scenes = _Scenes(table)
+    ttc = named = 0
+    for sid in table.scene_ids:
+        rec = table.record(sid)
+        if (rec["failure"] == "ttc").any():
+            fail = analyse_failures(scenes.get(sid), rec)
+            ttc += int((rec["failure"] == "ttc").sum())
+            named += int(np.sum(fail.inferred[rec["failure"] == "ttc"]))
+    assert ttc > 0 and named == ttc
 
 
 def mine_av2(logs, root: Path, cfg: MineConfig | None = None, inspect_scenes: int = 4, stride_s: float = 0.5

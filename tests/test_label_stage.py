@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -85,3 +86,27 @@ def test_score_scene_cli_on_golden(tmp_path):
     for k in ("nc", "dac", "ttc", "c"):
         np.testing.assert_array_equal(got[k], want[k], err_msg=k)
     np.testing.assert_allclose(got["pdms"], want["pdms"], atol=1e-3)
+
+
+def test_ego_choice_replaces_the_footprint_and_keys_the_units(shard_dir, tmp_path):
+    from pipeline.formats.shard import iter_shard
+    from pipeline.sources.av2 import AV2_EGO
+    from pipeline.stages.label import with_ego
+    from pipeline.types import PACIFICA
+
+    scenes = list(iter_shard(sorted((shard_dir / "shards").rglob("*.tar"))[0]))[:2]
+    fusion = [dataclasses.replace(s, ego_spec=AV2_EGO) for s in scenes]
+    assert with_ego(fusion, "log") == fusion  # the logged vehicle, unchanged
+    assert all(s.ego_spec == PACIFICA for s in with_ego(fusion, "pacifica"))  # NAVSIM-identical
+    with pytest.raises(ValueError, match="ego"):
+        with_ego(fusion, "truck")
+    with pytest.raises(ValueError):
+        LabelStageConfig(ego="truck")
+    out = tmp_path / "l"
+    run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
+    man = run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig(ego="pacifica"))
+    assert man["config"]["ego"] == "pacifica"
+    assert man["counts"]["shards_labelled"] == 2 and all(e["ego"] == "pacifica" for e in man["shards"])
+    rc = pipe_main(["label", str(shard_dir / "shards"), "--vocab", str(shard_dir / "vocab.npy"), "--out",
+                    str(tmp_path / "c"), "--ego", "pacifica"])
+    assert rc == 0 and json.loads((tmp_path / "c" / "manifest.json").read_text())["config"]["ego"] == "pacifica"

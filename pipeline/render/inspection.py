@@ -4,6 +4,7 @@ MCAP for Foxglove, the summary table and charts (``dawam-pipeline inspect`` is :
 from __future__ import annotations
 
 import html
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -13,37 +14,206 @@ import numpy as np
 from pipeline.formats.negatives import NegativeTable
 from pipeline.mining import FAILURE_NAMES
 from pipeline.pdm.labels import PASS_FAIL_COLUMNS
-from pipeline.render.bev import EXPERT_BGR, FAILURE_BGR, HIGHLIGHT_BGR, Trajectory, default_view, render_bev
-from pipeline.types import LOG_DT_S, STATIC_TYPES, Scene, SceneAgentCol
+from pipeline.render.bev import (
+    EXPERT_BGR,
+    FAILURE_BGR,
+    HIGHLIGHT_BGR,
+    Trajectory,
+    box_corners_xy,
+    draw_legend,
+    ego_box_xy,
+    fit_view,
+    render_bev,
+    scene_legend,
+)
+from pipeline.types import STATIC_TYPES, Scene, SceneAgentCol
 
 TABLE_COLUMNS = ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS")  # the picture's factor table, NAVSIM order + DDC
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
+# ---------------------------------------------------------------------------------------------- what the labels saw
+
+_SIM_DT_S = 0.1
+_TTC_OFFSETS = (0, 3, 6, 9)  # NAVSIM's TTC projections (steps of 0.1 s), as pipeline.pdm.collision.TTC_OFFSETS
+_TTC_STOPPED_MPS = 5e-3  # below this the ego is not projected (pipeline.pdm.collision.TTC_STOPPED_SPEED_MPS)
+_FAILURE_STEP_KIND = ("collision", "ttc", "offroad")  # kinds whose first_failure_s is a labeler step
+
+
+def simulated_states(scene: Scene, poses: np.ndarray) -> np.ndarray:
+    """The ego states the labeler scored for candidates ``poses`` (H, T, 3) at 0.5 s: resampled to 41 states at
+    0.1 s and tracked from the logged t0 state with the LQR tracker + bicycle model, exactly as
+    :func:`pipeline.pdm.score.score` does (its public functions, not a copy). Returns (H, 41, 11) states
+    (:class:`pipeline.pdm.simulate.StateCol`: rear axle x, y, yaw, then ego-frame velocity, ...)."""
+    from pipeline.pdm.context import SIM_TIMES_S
+    from pipeline.pdm.simulate import initial_state, resample_poses, simulate
+    from pipeline.types import FUTURE_DT_S
+
+    cand = np.asarray(poses, np.float64)
+    if cand.ndim == 2:
+        cand = cand[None]
+    if len(cand) == 0:
+        return np.zeros((0, len(SIM_TIMES_S), 11))
+    full = np.concatenate([np.zeros((len(cand), 1, 3)), cand], axis=1)
+    times = np.concatenate([[0.0], FUTURE_DT_S * np.arange(1, cand.shape[1] + 1)])
+    ego = np.asarray(scene.world.ego, np.float64)
+    if np.any(np.abs(ego[:3]) > 1e-6):
+        raise ValueError(f"{scene.scene_id}: world is not in the t0 rear-axle frame (ego pose {ego[:3]}); shard "
+                         "scenes are")
+    init = initial_state(ego[3:7])
+    return simulate(resample_poses(full, times, SIM_TIMES_S), init, scene.ego_spec)
+
+
+def _corners(cx: np.ndarray, cy: np.ndarray, yaw: np.ndarray, length: np.ndarray, width: np.ndarray) -> np.ndarray:
+    return box_corners_xy(np.stack([cx, cy], -1), yaw, length, width)
+
+
+def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Separating-axis test of convex quads ``a`` (..., 4, 2) and ``b`` (..., 4, 2) (boxes): True where they
+    overlap (touching counts)."""
+    a, b = np.broadcast_arrays(np.asarray(a, np.float64), np.asarray(b, np.float64))
+    hit = np.ones(a.shape[:-2], bool)
+    for poly in (a, b):
+        edge = np.roll(poly, -1, axis=-2) - poly
+        axes = np.stack([-edge[..., 1], edge[..., 0]], -1)[..., :2, :]  # a rectangle: two axes suffice
+        for k in range(2):
+            ax = axes[..., k, None, :]
+            pa, pb = (np.sum(q * ax, -1) for q in (a, b))
+            hit &= (pa.max(-1) >= pb.min(-1)) & (pb.max(-1) >= pa.min(-1))
+    return hit
+
+
+def infer_ttc_agent(scene: Scene, state: np.ndarray, step: int) -> tuple[int, int]:
+    """The agent a TTC violation at ``step`` is about, found geometrically (the labeler does not report it): the
+    simulated ego box at ``step`` projected along its heading by speed × 0, 0.3, 0.6, 0.9 s (NAVSIM's TTC rule) is
+    tested against the agents at frame ``step + offset``; the first offset with an overlap gives the agent (the
+    nearest of several). Without any overlap, the agent nearest the ego box at ``step``. Returns (agent slot, the
+    0.1 s frame of the overlap); (-1, step) when there is no agent."""
+    w, ego = scene.world, scene.ego_spec
+    st, va = np.asarray(w.agent_states, np.float64), np.asarray(w.agent_valid, bool)
+    if st.shape[1] == 0:
+        return -1, step
+    pad = (np.asarray(w.agent_tokens).astype(str) == "") | (np.asarray(w.agent_types).astype(str) == "")
+    s = np.asarray(state, np.float64)[step]
+    yaw, speed = s[2], float(np.hypot(s[3], s[4]))
+    d = np.array([np.cos(yaw), np.sin(yaw)])
+    centre = s[:2] + ego.rear_axle_to_center_m * d
+    offsets = _TTC_OFFSETS if speed >= _TTC_STOPPED_MPS else (0,)
+    for off in offsets:
+        f = step + off
+        if f >= st.shape[0]:
+            break
+        c = centre + speed * off * _SIM_DT_S * d
+        ego_box = _corners(c[0:1], c[1:2], np.array([yaw]), np.array([ego.length_m]), np.array([ego.width_m]))
+        ok = va[f] & ~pad
+        a = st[f]
+        boxes = _corners(a[:, SceneAgentCol.CX], a[:, SceneAgentCol.CY], a[:, SceneAgentCol.YAW],
+                         a[:, SceneAgentCol.LENGTH], a[:, SceneAgentCol.WIDTH])
+        hit = ok & boxes_overlap(ego_box, boxes)
+        if hit.any():
+            dist = np.hypot(a[:, SceneAgentCol.CX] - c[0], a[:, SceneAgentCol.CY] - c[1])
+            return int(np.flatnonzero(hit)[np.argmin(dist[hit])]), f
+    f = min(step, st.shape[0] - 1)
+    ok = va[f] & ~pad
+    if not ok.any():
+        return -1, step
+    dist = np.hypot(st[f, :, SceneAgentCol.CX] - centre[0], st[f, :, SceneAgentCol.CY] - centre[1])
+    dist[~ok] = np.inf
+    return int(np.argmin(dist)), f
+
+
+@dataclass(frozen=True)
+class Failures:
+    """What the labels measured for a scene's negatives: the simulated ego, the failure step and the agent.
+
+    Attributes:
+        states: (H, 41, 11) simulated states (:func:`simulated_states`).
+        expert_states: (41, 11) the expert's simulated states.
+        step: (H,) int, the 0.1 s step of the first failure (-1: no step, e.g. pdms_drop).
+        agent: (H,) int, agent slot involved (-1 none): the labeler's collision agent, inferred for TTC.
+        agent_frame: (H,) int, the 0.1 s frame at which that agent is involved (the step; for TTC the frame of the
+            projected-box overlap, step + 0..9).
+        inferred: (H,) bool, the agent was found geometrically (:func:`infer_ttc_agent`), not by the labeler.
+        agent_id: (H,) full track ids ("" none).
+    """
+
+    states: np.ndarray
+    expert_states: np.ndarray
+    step: np.ndarray
+    agent: np.ndarray
+    agent_frame: np.ndarray
+    inferred: np.ndarray
+    agent_id: tuple[str, ...]
+
+
+def analyse_failures(scene: Scene, rec: dict[str, np.ndarray]) -> Failures:
+    """Simulate every negative (and the expert) as the labeler did and name the agent of each failure."""
+    poses = np.asarray(rec["poses"], np.float64)
+    states = simulated_states(scene, np.concatenate([poses, np.asarray(scene.expert_future, np.float64)[None]]))
+    h = len(poses)
+    tokens = np.asarray(scene.world.agent_tokens).astype(str)
+    step = np.full(h, -1, np.int64)
+    agent = np.asarray(rec["agent_index"], np.int64).copy()
+    inferred = np.zeros(h, bool)
+    frame = np.full(h, -1, np.int64)
+    for i in range(h):
+        t = float(rec["first_failure_s"][i])
+        kind = str(rec["failure"][i])
+        if np.isfinite(t) and kind in _FAILURE_STEP_KIND:
+            step[i] = int(np.clip(round(t / _SIM_DT_S), 0, states.shape[1] - 1))
+        if kind == "ttc" or (kind == "collision" and agent[i] < 0 and step[i] >= 0):
+            if step[i] >= 0:
+                agent[i], frame[i] = infer_ttc_agent(scene, states[i], int(step[i]))
+                inferred[i] = agent[i] >= 0
+        if frame[i] < 0:
+            frame[i] = step[i]
+    ids = tuple(str(rec["agent_id"][i]) if not inferred[i] and str(rec["agent_id"][i])
+                else (str(tokens[agent[i]]) if agent[i] >= 0 else "") for i in range(h))
+    return Failures(states=states[:h], expert_states=states[h], step=step, agent=agent, agent_frame=frame,
+                    inferred=inferred, agent_id=ids)
+
+
 # ---------------------------------------------------------------------------------------------- one picture
 
 
-def _trajectories(scene: Scene, rec: dict[str, np.ndarray]) -> list[Trajectory]:
-    """Negatives farthest first (the closest on top), then the expert on top of everything."""
+def _trajectories(scene: Scene, rec: dict[str, np.ndarray], fail: Failures | None = None) -> list[Trajectory]:
+    """Simulated paths (thin), then the candidates farthest first (the closest on top), then the expert on top."""
     out = []
+    if fail is not None:
+        for i in range(len(rec["dist_m"]))[::-1]:
+            kind = str(rec["failure"][i])
+            out.append(Trajectory(fail.states[i, 1:, :3], FAILURE_BGR.get(kind, (200, 200, 200)),
+                                  "simulated (LQR-tracked) paths", thickness=1, dots=False, dt_s=_SIM_DT_S))
+        out.append(Trajectory(fail.expert_states[1:, :3], EXPERT_BGR, "simulated (LQR-tracked) paths", thickness=1,
+                              dots=False, dt_s=_SIM_DT_S))
     for i in range(len(rec["dist_m"]))[::-1]:
         kind = str(rec["failure"][i])
-        out.append(Trajectory(rec["poses"][i], FAILURE_BGR.get(kind, (200, 200, 200)), kind, tag=str(i + 1)))
-    return out + [Trajectory(scene.expert_future, EXPERT_BGR, "expert", dashed=True)]
+        out.append(Trajectory(rec["poses"][i], FAILURE_BGR.get(kind, (200, 200, 200)), f"{kind} candidate",
+                              tag=str(i + 1), ticks=True))
+    return out + [Trajectory(scene.expert_future, EXPERT_BGR, "expert (ticks: 1-4 s)", dashed=True, ticks=True,
+                             tick_labels=True)]
 
 
-def _failure_poses(rec: dict[str, np.ndarray]) -> list[tuple[np.ndarray, tuple[int, int, int]]]:
-    """Rear-axle pose of each negative at its first failure (interpolated on the 0.5 s poses, t0 = origin)."""
+def _raw_pose(poses: np.ndarray, t: float) -> np.ndarray:
+    """Rear-axle pose of a candidate at ``t`` s, interpolated on its 0.5 s poses (t0 = origin)."""
+    t_knots = 0.5 * np.arange(0, len(poses) + 1)
+    p = np.concatenate([np.zeros((1, 3)), np.asarray(poses, np.float64)], 0)
+    yaw = np.unwrap(p[:, 2])
+    return np.array([np.interp(t, t_knots, p[:, 0]), np.interp(t, t_knots, p[:, 1]), np.interp(t, t_knots, yaw)])
+
+
+def _failure_poses(rec: dict[str, np.ndarray], fail: Failures) -> list[tuple[np.ndarray, tuple[int, int, int], str]]:
+    """At each negative's first failure: the *simulated* ego pose the labels measured (solid) and the raw
+    candidate's pose at the same time (faint, beside it)."""
     out = []
-    t_knots = 0.5 * np.arange(0, 9)
     for i in range(len(rec["dist_m"])):
         t = float(rec["first_failure_s"][i])
         if not np.isfinite(t):
             continue
-        p = np.concatenate([np.zeros((1, 3)), np.asarray(rec["poses"][i], np.float64)], 0)
-        yaw = np.unwrap(p[:, 2])
-        pose = np.array([np.interp(t, t_knots, p[:, 0]), np.interp(t, t_knots, p[:, 1]), np.interp(t, t_knots, yaw)])
-        out.append((pose, FAILURE_BGR.get(str(rec["failure"][i]), (200, 200, 200))))
+        colour = FAILURE_BGR.get(str(rec["failure"][i]), (200, 200, 200))
+        out.append((_raw_pose(rec["poses"][i], t), colour, "faint"))
+        k = int(fail.step[i]) if fail.step[i] >= 0 else int(np.clip(round(t / _SIM_DT_S), 0, fail.states.shape[1] - 1))
+        out.append((fail.states[i, k, :3].copy(), colour, "solid"))
     return out
 
 
@@ -51,9 +221,23 @@ def _fmt(v: float) -> str:
     return "nan" if not np.isfinite(v) else (f"{v:.0f}" if v in (0.0, 1.0) else f"{v:.2f}")
 
 
-def table_rows(rec: dict[str, np.ndarray], columns: list[str]) -> list[dict[str, str]]:
-    """Factor table of one scene: the expert, then one row per negative (strings, for the panel and HTML)."""
+def _agent_keys(fail: Failures | None) -> dict[str, str]:
+    """Short keys (a, b, ...) for the involved agents' full ids, in order of first appearance."""
+    keys: dict[str, str] = {}
+    for a in (fail.agent_id if fail is not None else ()):
+        if a and a not in keys:
+            n = len(keys)
+            keys[a] = chr(ord("a") + n % 26) + ("" if n < 26 else str(n // 26))
+    return keys
+
+
+def table_rows(rec: dict[str, np.ndarray], columns: list[str], fail: Failures | None = None,
+               short_agents: bool = False) -> list[dict[str, str]]:
+    """Factor table of one scene: the expert, then one row per negative (strings, for the panel and HTML). The agent
+    is the full track id (``short_agents``: its key a, b, ... as listed under the picture's table); ``(inferred)``
+    / ``*`` marks an agent found geometrically (TTC) rather than reported by the labeler."""
     col = {c: i for i, c in enumerate(columns)}
+    keys = _agent_keys(fail)
     rows = [{"#": "E", "kind": "expert", "src": "log", "d[m]": "0.00", "t[s]": "", "agent": "",
              **{c: _fmt(float(rec["expert_labels"][col[c]])) for c in TABLE_COLUMNS}}]
     for i in range(len(rec["dist_m"])):
@@ -64,31 +248,42 @@ def table_rows(rec: dict[str, np.ndarray], columns: list[str]) -> list[dict[str,
         else:
             src = f"bank {int(rec['bank_index'][i])}"
         t = float(rec["first_failure_s"][i])
+        agent = fail.agent_id[i] if fail is not None else str(rec["agent_id"][i])
+        inferred = bool(fail.inferred[i]) if fail is not None else False
+        if short_agents and agent:
+            agent = keys.get(agent, agent) + ("*" if inferred else "")
+        elif inferred:
+            agent += " (inferred)"
         rows.append({"#": str(i + 1), "kind": str(rec["failure"][i]), "src": src, "d[m]": f"{rec['dist_m'][i]:.2f}",
-                     "t[s]": "" if not np.isfinite(t) else f"{t:.1f}", "agent": str(rec["agent_id"][i])[:10],
+                     "t[s]": "" if not np.isfinite(t) else f"{t:.1f}", "agent": agent,
                      **{c: _fmt(float(rec["labels"][i, col[c]])) for c in TABLE_COLUMNS}})
     return rows
 
 
-def _panel(rows: list[dict[str, str]], width: int, height: int, cams: list[np.ndarray], title: str) -> np.ndarray:
+def _panel(rows: list[dict[str, str]], width: int, height: int, cams: list[np.ndarray], title: str,
+           notes: list[str] = (), legend: list = ()) -> np.ndarray:
     img = np.full((height, width, 3), (28, 28, 28), np.uint8)
     y = 8
     if cams:
         w_each = (width - 8 * (len(cams) + 1)) // len(cams)
+        h_cap = int(0.3 * height)  # portrait cameras must not push the table off the panel
         x = 8
         hmax = 0
         for c in cams:
             h = max(1, int(round(c.shape[0] * w_each / c.shape[1])))
-            img[y:y + h, x:x + w_each] = cv2.resize(c, (w_each, h), interpolation=cv2.INTER_AREA)[: height - y]
+            ww = w_each
+            if h > h_cap:
+                ww, h = max(1, int(round(w_each * h_cap / h))), h_cap
+            img[y:y + h, x:x + ww] = cv2.resize(c, (ww, h), interpolation=cv2.INTER_AREA)[: height - y]
+            cv2.putText(img, "t0-0.5 s" if x == 8 and len(cams) > 1 else "t0", (x + 4, y + 16), _FONT, 0.4,
+                        (255, 255, 255), 1, cv2.LINE_AA)
             x += w_each + 8
             hmax = max(hmax, h)
-        cv2.putText(img, "t0-0.5 s", (12, y + 16), _FONT, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
-        cv2.putText(img, "t0", (16 + w_each, y + 16), _FONT, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
         y += hmax + 10
     cv2.putText(img, title, (8, y + 14), _FONT, 0.45, (235, 235, 235), 1, cv2.LINE_AA)
-    y += 26
+    y += 32
     keys = ["#", "kind", "d[m]", "t[s]", *TABLE_COLUMNS, "src", "agent"]
-    widths = {"#": 24, "kind": 74, "d[m]": 42, "t[s]": 34, "src": 150, "agent": 80}
+    widths = {"#": 24, "kind": 74, "d[m]": 42, "t[s]": 34, "src": 168, "agent": 50}
     scale = 0.38
     x = 8
     xs = {}
@@ -99,9 +294,14 @@ def _panel(rows: list[dict[str, str]], width: int, height: int, cams: list[np.nd
         cv2.putText(img, k, (xs[k], y), _FONT, scale, (180, 180, 180), 1, cv2.LINE_AA)
     y += 6
     cv2.line(img, (8, y), (width - 8, y), (90, 90, 90), 1)
-    for r in rows:
+    legend_h = 8 + 20 * (-(-len(legend) // 2)) if legend else 0
+    bottom = height - legend_h - 10 - 16 * len(notes)
+    for n_row, r in enumerate(rows):
         y += 18
-        if y > height - 6:
+        if y > bottom:
+            cv2.putText(img, f"... {len(rows) - n_row} more rows in the HTML table", (8, y), _FONT, scale,
+                        (180, 180, 180), 1, cv2.LINE_AA)
+            y += 4
             break
         colour = EXPERT_BGR if r["kind"] == "expert" else FAILURE_BGR.get(r["kind"], (200, 200, 200))
         for k in keys:
@@ -109,23 +309,28 @@ def _panel(rows: list[dict[str, str]], width: int, height: int, cams: list[np.nd
             if k in PASS_FAIL_COLUMNS and r[k] not in ("1", "nan"):
                 c = (90, 90, 255)  # a failing / partial factor stands out
             cv2.putText(img, r[k], (xs[k], y), _FONT, scale, c, 1, cv2.LINE_AA)
+    y += 8
+    for line in notes:
+        y += 16
+        cv2.putText(img, line, (8, y), _FONT, scale, (215, 215, 215), 1, cv2.LINE_AA)
+    if legend:
+        draw_legend(img, legend, origin_px=(4, height - legend_h - 4), scale=0.4, columns=2,
+                    column_w=(width - 8) // 2)
     return img
 
 
-def render_scene(scene: Scene, rec: dict[str, np.ndarray], columns: list[str], *, size_px: int = 800,
-                 range_m: float = 60.0, with_camera: bool = True) -> np.ndarray:
-    """The full inspect picture of one scene: BEV (left) and a panel with camera frames and the factor table."""
-    trajs = _trajectories(scene, rec)
-    # highlight the agent of the closest negative that involves one, at its failure step
-    hi, hf = -1, 0
-    with_agent = np.flatnonzero(np.asarray(rec["agent_index"]) >= 0)
-    if len(with_agent):
-        j = int(with_agent[0])
-        hi = int(rec["agent_index"][j])
-        t = float(rec["first_failure_s"][j])
-        hf = int(round(t / LOG_DT_S)) if np.isfinite(t) else 0
-    bev = render_bev(scene, trajs, view=default_view(size_px, range_m), highlight_agent=hi,
-                     highlight_frame=hf, footprint_at=_failure_poses(rec), title=scene.scene_id)
+def render_scene_parts(scene: Scene, rec: dict[str, np.ndarray], columns: list[str], *, size_px: int = 800,
+                       range_m: float = 60.0, with_camera: bool = True, fail: Failures | None = None,
+                       legend_in_bev: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """The BEV (cropped to the content, at most ``range_m`` wide) and the side panel (camera frames, the factor
+    table, the involved agents' full ids, the legend) of one scene."""
+    fail = fail if fail is not None else analyse_failures(scene, rec)
+    trajs = _trajectories(scene, rec, fail)
+    # every involved agent, outlined at t0 and at its failure step
+    pairs = sorted({(int(a), int(f)) for a, f in zip(fail.agent, fail.agent_frame) if a >= 0})
+    view = _content_view(scene, rec, fail, size_px, range_m)
+    bev = render_bev(scene, trajs, view=view, highlight_agents=pairs, footprint_at=_failure_poses(rec, fail),
+                     title=scene.scene_id, legend=legend_in_bev)
     cams = []
     if with_camera:
         for jpg in scene.obs.camera_jpegs:
@@ -135,9 +340,44 @@ def render_scene(scene: Scene, rec: dict[str, np.ndarray], columns: list[str], *
     n = len(rec["dist_m"])
     title = (f"{n} negative{'s' if n != 1 else ''}; labelled {int(rec['bank_candidates'])} bank + "
              f"{int(rec['perturb_candidates'])} perturbed")
-    if hi >= 0:
-        title += f"; magenta = agent {str(scene.world.agent_tokens[hi])[:10]}"
-    panel = _panel(table_rows(rec, columns), int(size_px * 0.85), size_px, cams, title)
+    keys = _agent_keys(fail)
+    types = np.asarray(scene.world.agent_types).astype(str)
+    tokens = np.asarray(scene.world.agent_tokens).astype(str)
+    notes = []
+    for aid, key in keys.items():
+        slot = np.flatnonzero(tokens == aid)
+        typ = types[slot[0]] if len(slot) else "?"
+        inf = [str(i + 1) for i in range(n) if fail.agent_id[i] == aid and fail.inferred[i]]
+        notes.append(f"{key} = {aid} ({typ})" + (f"; * rows {','.join(inf)}: inferred (TTC box overlap)"
+                                                  if inf else ""))
+    legend = scene_legend(scene, trajs, highlight=bool(pairs), footprints=[
+        ((235, 235, 235), "simulated ego at 1st failure (kind colour)", "outline"),
+        ((235, 235, 235), "raw candidate then (faint)", "faint")] if len(_failure_poses(rec, fail)) else [])
+    panel = _panel(table_rows(rec, columns, fail, short_agents=True), int(size_px * 0.85), size_px, cams, title,
+                   notes[:6], legend)
+    return bev, panel
+
+
+def _content_view(scene: Scene, rec: dict[str, np.ndarray], fail: Failures, size_px: int, range_m: float):
+    """A window around what the picture is about: the ego, the expert, every candidate and its simulated path,
+    the involved agents at their failure frames (+ 5 m; at least 24 m, at most ``range_m``; narrower than tall, down
+    to 0.6, when the content is)."""
+    pts = [ego_box_xy(np.zeros(3), scene.ego_spec), np.asarray(scene.expert_future, np.float64)[:, :2],
+           fail.expert_states[:, :2]]
+    if len(rec["dist_m"]):
+        pts += [np.asarray(rec["poses"], np.float64)[..., :2].reshape(-1, 2), fail.states[..., :2].reshape(-1, 2)]
+    st, va = np.asarray(scene.world.agent_states, np.float64), np.asarray(scene.world.agent_valid, bool)
+    for a, f in zip(fail.agent.tolist(), fail.agent_frame.tolist()):  # at the failure (t0 may be far away)
+        if a >= 0 and 0 <= f < st.shape[0] and va[f, a]:
+            pts.append(st[f, a, [SceneAgentCol.CX, SceneAgentCol.CY]][None])
+    return fit_view(np.concatenate([np.asarray(p).reshape(-1, 2) for p in pts]), size_px, range_m,
+                    min_range_m=min(24.0, range_m), margin_m=5.0, keep_xy=pts[0], min_aspect=0.6)
+
+
+def render_scene(scene: Scene, rec: dict[str, np.ndarray], columns: list[str], *, size_px: int = 800,
+                 range_m: float = 60.0, with_camera: bool = True) -> np.ndarray:
+    """The full inspect picture of one scene: BEV (left) and a panel with camera frames and the factor table."""
+    bev, panel = render_scene_parts(scene, rec, columns, size_px=size_px, range_m=range_m, with_camera=with_camera)
     return np.concatenate([bev, panel], axis=1)
 
 
@@ -148,34 +388,78 @@ def png_bytes(img: np.ndarray) -> bytes:
     return buf.tobytes()
 
 
-def _html_table(rows: list[dict[str, str]]) -> str:
+def render_thumbnail(scene: Scene, rec: dict[str, np.ndarray], fail: Failures, thumb_px: int = 320,
+                     range_m: float = 60.0) -> np.ndarray:
+    """The gallery thumbnail: the BEV alone (cropped to the content), drawn at twice ``thumb_px`` without legend or
+    title and shrunk, so lines stay crisp; (thumb_px, width <= thumb_px, 3) BGR."""
+    big = 2 * thumb_px
+    trajs = _trajectories(scene, rec, fail)
+    pairs = sorted({(int(a), int(f)) for a, f in zip(fail.agent, fail.agent_frame) if a >= 0})
+    bev = render_bev(scene, trajs, view=_content_view(scene, rec, fail, big, range_m), highlight_agents=pairs,
+                     footprint_at=_failure_poses(rec, fail), legend=False, title="", ego_speed=False)
+    width = max(1, int(round(bev.shape[1] * thumb_px / bev.shape[0])))
+    return cv2.resize(bev, (width, thumb_px), interpolation=cv2.INTER_AREA)
+
+
+_FAIL_CELL = "style='color:#f66'"
+
+
+def html_table(rows: list[dict[str, str]], small: bool = False) -> str:
+    """A factor table as HTML text (failing pass/fail factors red, the kind in its colour)."""
+    if not rows:
+        return ""
     keys = list(rows[0])
     head = "".join(f"<th>{html.escape(k)}</th>" for k in keys)
-    body = "".join("<tr>" + "".join(f"<td>{html.escape(r[k])}</td>" for k in keys) + "</tr>" for r in rows)
-    return f"<table><tr>{head}</tr>{body}</table>"
+    body = []
+    for r in rows:
+        cells = []
+        for k in keys:
+            attr = ""
+            if k in PASS_FAIL_COLUMNS and r[k] not in ("1", "nan", ""):
+                attr = " " + _FAIL_CELL
+            elif k in ("#", "kind"):
+                b, g, rr = EXPERT_BGR if r.get("kind") == "expert" else FAILURE_BGR.get(r.get("kind", ""),
+                                                                                        (200, 200, 200))
+                attr = f" style='color:#{rr:02x}{g:02x}{b:02x}'"
+            cells.append(f"<td{attr}>{html.escape(r[k])}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    return f"<table{' class=s' if small else ''}><tr>{head}</tr>{''.join(body)}</table>"
 
 
 GALLERY_CSS = ("body{font-family:sans-serif;background:#1e1e1e;color:#ddd} a{color:#8cf} "
-               "table{border-collapse:collapse}"
-        "td,th{border:1px solid #555;padding:2px 6px;font-size:12px} .g{display:flex;flex-wrap:wrap}"
-        ".c{margin:4px;width:%dpx;font-size:11px;word-break:break-all}")
+               "table{border-collapse:collapse;margin-top:4px}"
+               "td,th{border:1px solid #555;padding:2px 6px;font-size:12px} .g{display:flex;flex-wrap:wrap}"
+               "table.s td,table.s th{font-size:10px;padding:1px 3px} .charts img{margin:4px;background:#fff}"
+               ".c{margin:6px;width:%dpx;font-size:11px;word-break:break-all}")
 
 
-def scene_page(scene_id: str, png_name: str, rows: list[dict[str, str]]) -> str:
+def scene_page(scene_id: str, png_name: str, rows: list[dict[str, str]], mcap: str | None = None,
+               gallery: str | None = "../index.html") -> str:
+    """The scene's HTML page: the full picture, the factor table (full agent ids) and links (MCAP, gallery)."""
+    links = []
+    if mcap:
+        links.append(f"<a href='{html.escape(mcap)}'>MCAP for Foxglove</a>")
+    if gallery:
+        links.append(f"<a href='{html.escape(gallery)}'>gallery</a>")
     return (f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(scene_id)}</title>"
             f"<style>{GALLERY_CSS % 320}</style></head><body><h3>{html.escape(scene_id)}</h3>"
-            f"<img src='{html.escape(png_name)}' style='max-width:100%'>{_html_table(rows)}"
-            "<p><a href='../index.html'>gallery</a></p></body></html>\n")
+            f"<img src='{html.escape(png_name)}' alt='{html.escape(scene_id)}' style='max-width:100%'>"
+            f"{html_table(rows)}<p>Agents marked <i>(inferred)</i> were found geometrically at the TTC step (the "
+            f"labeler does not report a TTC agent).</p><p>{' · '.join(links)}</p></body></html>\n")
 
 
 # ---------------------------------------------------------------------------------------------- MCAP
 
 
-def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray]) -> None:
+def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray], fail: Failures | None = None
+                     ) -> None:
     """The scene (ego along the expert, agents per 0.1 s frame, map) plus negatives as an MCAP for Foxglove.
 
-    Everything is in the scene frame, published as frame ``map``; ``base_link`` follows the expert at 10 Hz.
+    Everything is in the scene frame, published as frame ``map``; ``base_link`` follows the expert at 10 Hz. The
+    involved agents (the labeler's collision agents and the inferred TTC agents, :func:`analyse_failures`) are
+    magenta; each negative's metadata names its agent (``agent_inferred`` = 1 for an inferred one).
     """
+    fail = fail if fail is not None else analyse_failures(scene, rec)
     from foxglove_schemas_protobuf.Color_pb2 import Color
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
@@ -244,7 +528,8 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray])
                 metadata=[KeyValuePair(key="failure", value=kind),
                           KeyValuePair(key="dist_m", value=f"{float(rec['dist_m'][i]):.3f}"),
                           KeyValuePair(key="first_failure_s", value=f"{float(rec['first_failure_s'][i]):.1f}"),
-                          KeyValuePair(key="agent_id", value=str(rec["agent_id"][i])),
+                          KeyValuePair(key="agent_id", value=fail.agent_id[i]),
+                          KeyValuePair(key="agent_inferred", value=str(int(fail.inferred[i]))),
                           KeyValuePair(key="source", value=str(rec["source"][i]))])
             stamp(ent.timestamp, t0)
         writer.write_message("/planning/negatives", upd, log_time=t0, publish_time=t0)
@@ -252,7 +537,7 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray])
         fut = np.concatenate([np.zeros((1, 3)), np.asarray(scene.expert_future_10hz, np.float64)], 0)
         st, va = np.asarray(w.agent_states, np.float64), np.asarray(w.agent_valid, bool)
         tokens, types = np.asarray(w.agent_tokens).astype(str), np.asarray(w.agent_types).astype(str)
-        highlight = set(np.asarray(rec["agent_index"])[np.asarray(rec["agent_index"]) >= 0].tolist())
+        highlight = set(fail.agent[fail.agent >= 0].tolist())
         for f in range(st.shape[0]):
             t = t0 + f * 100_000_000
             if f < len(fut):
@@ -330,28 +615,51 @@ def summary_table(summ: dict[str, Any]) -> str:
     return "\n".join(x for x in lines if x)
 
 
-def write_charts(summ: dict[str, Any], out_dir: Path, max_per_scene: int) -> list[Path]:
-    """Bar/histogram PNGs with matplotlib (Agg backend): failure kinds, distance to expert, negatives per scene."""
+def write_charts(summ: dict[str, Any], out_dir: Path, max_per_scene: int | None = None) -> list[Path]:
+    """Bar/histogram PNGs with matplotlib (Agg backend): failure kinds, distance to expert, negatives per scene, each
+    with a title and axis titles; the negatives-per-scene axis ends at the largest count seen (``max_per_scene`` is
+    accepted for compatibility and only caps it)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
+    from matplotlib.ticker import MaxNLocator
 
     out_dir.mkdir(parents=True, exist_ok=True)
     rgb = {k: (v[2] / 255, v[1] / 255, v[0] / 255) for k, v in FAILURE_BGR.items()}
+    per_scene = np.asarray(summ["_per_scene"], np.int64)
+    top = int(per_scene.max()) if len(per_scene) else 0
+    if max_per_scene is not None:
+        top = min(top, int(max_per_scene)) if len(per_scene) else 0
+
+    def kinds(ax: Any) -> None:
+        names = list(summ["per_kind"])
+        ax.bar(names, list(summ["per_kind"].values()), color=[rgb[k] for k in names])
+        ax.set_xlabel("primary failure kind")
+        ax.set_ylabel("negatives")
+
+    def dist(ax: Any) -> None:
+        d = np.asarray(summ["_dist"], np.float64)
+        ax.hist(d, bins=20, range=(0.0, max(float(d.max()) if len(d) else 1.0, 1e-3)), color="#4a90d9")
+        ax.set_xlabel("distance to the expert (m)")
+        ax.set_ylabel("negatives")
+
+    def per(ax: Any) -> None:
+        ax.hist(per_scene, bins=np.arange(top + 2) - 0.5, color="#d9904a")
+        ax.set_xlim(-0.5, top + 0.5)
+        ax.set_xlabel("negatives in the scene")
+        ax.set_ylabel("scenes")
+
     paths = []
-    charts = [
-        ("failure_kinds.png", "failure kinds", lambda ax: ax.bar(list(summ["per_kind"]),
-                                                                         list(summ["per_kind"].values()),
-                                                                  color=[rgb[k] for k in summ["per_kind"]])),
-        ("distance_to_expert.png", "distance to expert (m)",
-         lambda ax: ax.hist(summ["_dist"], bins=20, color="#4a90d9")),
-        ("negatives_per_scene.png", "negatives per scene",
-         lambda ax: ax.hist(summ["_per_scene"], bins=np.arange(max_per_scene + 2) - 0.5, color="#d9904a")),
-    ]
+    charts = [("failure_kinds.png", "negatives by primary failure kind", kinds),
+              ("distance_to_expert.png", "distance to the expert", dist),
+              ("negatives_per_scene.png", f"negatives per scene ({len(per_scene)} scenes)", per)]
     for name, title, draw in charts:
         fig, ax = plt.subplots(figsize=(5, 3.2), dpi=100)
         draw(ax)
+        ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+        if name == "negatives_per_scene.png":
+            ax.xaxis.set_major_locator(MaxNLocator(integer=True))
         ax.set_title(title)
         ax.grid(alpha=0.3)
         fig.tight_layout()
@@ -360,5 +668,3 @@ def write_charts(summ: dict[str, Any], out_dir: Path, max_per_scene: int) -> lis
         plt.close(fig)
         paths.append(p)
     return paths
-
-

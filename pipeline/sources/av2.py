@@ -7,8 +7,15 @@ Inputs per log (``docs/av2.md``, ``data_formats.md`` §2):
 * ``map/log_map_archive_*.json``: drivable areas, lane segments, pedestrian crossings in city metres;
 * optional ``sensors/cameras/ring_front_center/<timestamp_ns>.jpg`` (+ ``calibration/``).
 
-Output frames: the LogSegment's ``map`` frame is the AV2 city frame; ``base_link`` is AV2's egovehicle frame (rear
-axle according to the AV2 documentation, unverified). Planning is 2-D: boxes and the ego keep yaw only, z is kept.
+Output frames: the LogSegment's ``map`` frame is the AV2 city frame; ``base_link`` is AV2's egovehicle frame, whose
+origin is the rear-axle centre (the AV2 documentation says so, and the data agree: the origin is ~0.31 m above the
+official ground-height raster, about a wheel radius, and its lateral velocity in turns is ~0.02 m/s where a box
+centre 1.42 m ahead would slip at ~0.28 m/s; ``docs/av2.md``). Planning is 2-D: boxes and the ego keep yaw only, z
+is kept.
+
+Camera images: AV2's ring camera JPEGs are already rectified (the calibration's k1..k3 describe the lens and are
+informational), so they are passed through byte for byte; ``undistort_images=True`` is the explicit choice for a
+source whose images still need ``cv2.undistort``.
 
 Reading Feather needs ``pyarrow`` (the optional ``av2`` extra); it is imported lazily.
 """
@@ -125,6 +132,8 @@ AV2_LICENSE: Final[str] = (
 _ATTRIBUTION: Final[str] = "\u00a9 2022 Argo AI, LLC"
 
 _FRONT_CAMERA_NAME: Final[str] = "ring_front_center"
+# AV2 publishes rectified images (k1..k3 are informational): importing them must not undistort a second time.
+AV2_UNDISTORT_IMAGES: Final[bool] = False
 
 # Camera optical frame (z forward, x right, y down) expressed in the ego frame (x forward, y left, z up).
 _EGO_R_OPTICAL: Final[np.ndarray] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
@@ -576,10 +585,12 @@ def _read_front_calibration(log_dir: Path, width: int, height: int) -> tuple[Cam
 
 
 def _read_front_images(
-    log_dir: Path, pose_time_ns: np.ndarray, camera: CameraInfo | None, jpeg_quality: int
+    log_dir: Path, pose_time_ns: np.ndarray, camera: CameraInfo | None, jpeg_quality: int,
+    undistort_images: bool = False,
 ) -> tuple[CameraInfo, np.ndarray, tuple[bytes, ...]] | None:
-    """The ring_front_center JPEG nearest each pose (within half a frame), undistorted when the calibration has
-    distortion. None when the log has no front images."""
+    """The ring_front_center JPEG nearest each pose (within half a frame). The original bytes are kept (AV2 images
+    are rectified); only with ``undistort_images`` and a calibration with distortion are they undistorted and
+    re-encoded. None when the log has no front images."""
     img_dir = log_dir / "sensors" / "cameras" / _FRONT_CAMERA_NAME
     files = sorted(img_dir.glob("*.jpg")) if img_dir.is_dir() else []
     if not files:
@@ -619,7 +630,7 @@ def _read_front_images(
         img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
         if img is None or img.shape[:2] != (h, w):
             raise Av2ImportError(f"{files[i]}: image does not decode to {w}x{h}")
-        if dist is not None:
+        if undistort_images and dist is not None:
             img = cv2.undistort(img, camera.K, dist)
             ok_enc, buf = cv2.imencode(".jpg", img, [cv2.IMWRITE_JPEG_QUALITY, jpeg_quality])
             if not ok_enc:
@@ -640,6 +651,7 @@ def import_av2_log(
     camera: CameraInfo | None = None,
     command_rule: CommandRule = CommandRule(),
     jpeg_quality: int = 90,
+    undistort_images: bool = AV2_UNDISTORT_IMAGES,
 ) -> LogSegment:
     """Convert one Argoverse 2 sensor-log folder into a :class:`LogSegment`.
 
@@ -651,6 +663,9 @@ def import_av2_log(
             calibration read from ``calibration/`` (images must match its size, and are used as they are).
         command_rule: how the driving command is derived from the expert path.
         jpeg_quality: JPEG quality for rendered or undistorted frames.
+        undistort_images: undistort the camera images with the calibration's k1, k2, k3 (default False: AV2 images
+            are already rectified and a second undistortion bends straight lines; True only for a source whose
+            images are raw).
 
     Returns:
         The log: poses at the annotation sweeps (10 Hz) in the city frame, agents, map, derived commands, camera.
@@ -698,7 +713,7 @@ def import_av2_log(
                 f"+-{command_rule.turn_deg:g} deg)"),
     )
 
-    images = _read_front_images(log_dir, pose_time_ns, camera, jpeg_quality)
+    images = _read_front_images(log_dir, pose_time_ns, camera, jpeg_quality, undistort_images)
     if images is not None:
         cam, img_ns, jpegs = images
         return log.replace(camera=cam, image_time_ns=img_ns, image_jpeg=jpegs,

@@ -21,6 +21,9 @@ class ImportAv2Config:
     render_camera: bool = field_help("render the front camera from the log's geometry when it has no images",
                                      default=True)
     jpeg_quality: int = field_help("JPEG quality of rendered frames (1-100)", default=90)
+    undistort_images: bool = field_help(
+        "undistort camera images with the calibration's k1..k3 (off: AV2 images are already rectified, kept byte "
+        "for byte)", default=False)
     command_lookahead_m: float = field_help("driving command: look-ahead distance along the ego path", default=25.0)
     command_lookahead_s: float = field_help("driving command: minimum look-ahead time", default=3.0)
     command_turn_deg: float = field_help("driving command: heading change that makes a LEFT/RIGHT", default=20.0)
@@ -76,7 +79,7 @@ def _import_one(p: _Params, out: Outputs) -> dict[str, Any]:
     rule = CommandRule(lookahead_m=cfg.command_lookahead_m, lookahead_s=cfg.command_lookahead_s,
                        turn_deg=cfg.command_turn_deg)
     log = import_av2_log(p.log_dir, render_camera=cfg.render_camera, command_rule=rule,
-                         jpeg_quality=cfg.jpeg_quality)
+                         jpeg_quality=cfg.jpeg_quality, undistort_images=cfg.undistort_images)
     name = f"av2_{p.log_dir.name}.mcap"
     write_log(log, out.path(name))
     return {"file": name, "poses": int(len(log.pose_time_ns)), "agents_rows": int(len(log.agents.track_id)),

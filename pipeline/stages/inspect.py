@@ -1,9 +1,10 @@
 """``dawam-pipeline inspect``: look at mined hard negatives: BEV PNGs, an HTML gallery with charts, or MCAP.
 
 * ``inspect NEG_DIR --scene ID --out DIR``: ``DIR/<ID>.png`` (BEV + factor table + camera frames) and ``<ID>.html``.
-* ``inspect NEG_DIR --out DIR``: a static gallery: ``index.html`` (one thumbnail per scene, linking to
-  ``scenes/<ID>.html`` with the full PNG and the factor table), ``charts/*.png`` (failure kinds, distance to the
-  expert, negatives per scene; matplotlib, Agg), ``summary.json``, and the same summary printed as a table.
+* ``inspect NEG_DIR --out DIR``: a static gallery: ``index.html`` (one BEV thumbnail per scene with its factor table
+  as HTML text, linking to ``scenes/<ID>.html`` with the full PNG and table and to ``mcap/<ID>.mcap``; scenes
+  spread over logs, failure kinds and time), ``charts/*.png`` (failure kinds, distance to the expert, negatives per
+  scene; matplotlib, Agg), ``summary.json``, and the same summary printed as a table.
 * ``--format mcap``: ``<ID>.mcap`` per scene (layout v1 style topics in the scene frame plus ``/planning/expert`` and
   ``/planning/negatives`` line primitives) that opens in Foxglove.
 
@@ -35,8 +36,11 @@ from dawam_core.manifest import MANIFEST_NAME, write_manifest
 from pipeline.formats.negatives import NegativeTable
 from pipeline.render.inspection import (
     GALLERY_CSS,
+    analyse_failures,
+    html_table,
     png_bytes,
-    render_scene,
+    render_scene_parts,
+    render_thumbnail,
     scene_page,
     summarise,
     summary_table,
@@ -46,10 +50,6 @@ from pipeline.render.inspection import (
 )
 from pipeline.stages.runner import stage_output
 from pipeline.types import Scene
-
-TABLE_COLUMNS = ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS")
-_FACTOR_COLUMNS = ("NC", "DAC", "DDC", "TTC", "C")  # pass/fail factors: drawn red when not 1
-_FONT = cv2.FONT_HERSHEY_SIMPLEX
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -62,8 +62,10 @@ class InspectConfig:
     size_px: int = field_help("BEV picture size (pixels, square)", default=800)
     range_m: float = field_help("metres spanned by the BEV picture", default=60.0)
     with_camera: bool = field_help("show the two input camera frames beside the BEV", default=True)
-    thumb_px: int = field_help("gallery thumbnail width (pixels)", default=320)
+    thumb_px: int = field_help("gallery thumbnail height (pixels; the BEV alone, at most as wide)", default=320)
     only_with_negatives: bool = field_help("gallery: skip scenes without negatives", default=False)
+    with_mcap: bool = field_help("gallery: also write mcap/<ID>.mcap per scene and link it from the pages",
+                                 default=True)
 
     def __post_init__(self) -> None:
         if self.max_scenes < 1 or self.size_px < 200 or self.thumb_px < 32:
@@ -100,12 +102,79 @@ class _Scenes:
 # ---------------------------------------------------------------------------------------------- stage
 
 
+def _spread_order(t0s: list[int]) -> list[int]:
+    """Indices of ``t0s`` in an order that spreads them out: the middle one first, then each next one as far as
+    possible (in time) from those already taken; ties go to the earlier one. Consecutive t0s of a drive are
+    near-duplicates, so a gallery should not show them side by side."""
+    t = np.asarray(t0s, np.float64)
+    if len(t) == 0:
+        return []
+    order = [int(np.argsort(t, kind="stable")[len(t) // 2])]
+    gap = np.abs(t - t[order[0]])
+    gap[order[0]] = -1
+    while len(order) < len(t):
+        j = int(np.argmax(gap))
+        order.append(j)
+        gap = np.minimum(gap, np.abs(t - t[j]))
+        gap[order] = -1
+    return order
+
+
+def _round_robin(queues: list[list[str]]) -> list[str]:
+    out, k = [], 0
+    while any(k < len(q) for q in queues):
+        out += [q[k] for q in queues if k < len(q)]
+        k += 1
+    return out
+
+
+def _scene_log_t0(scene_id: str) -> tuple[str, int]:
+    log, sep, t0 = scene_id.rpartition("__")
+    return (log, int(t0)) if sep and t0.isdigit() else (scene_id, 0)
+
+
+def _log_order(by_kind: dict[str, list[str]], limit: int) -> list[str]:
+    """One log's scenes with negatives: the dominant kinds in turn, each time the scene of that kind farthest in time
+    from every scene already taken in this log (the first: the kind's middle t0), so that neither one kind nor
+    neighbouring t0s (near-duplicates) fill the gallery."""
+    queues = {k: sorted(v, key=lambda x: _scene_log_t0(x)[1]) for k, v in sorted(by_kind.items())}
+    taken_t: list[int] = []
+    out: list[str] = []
+    while len(out) < limit and any(queues.values()):
+        for kind in list(queues):
+            q = queues[kind]
+            if not q or len(out) >= limit:
+                continue
+            t = np.array([_scene_log_t0(x)[1] for x in q], np.float64)
+            if taken_t:
+                j = int(np.argmax(np.min(np.abs(t[:, None] - np.array(taken_t, np.float64)[None]), axis=1)))
+            else:
+                j = len(q) // 2
+            out.append(q.pop(j))
+            taken_t.append(int(t[j]))
+    return out
+
+
 def _choose_scenes(table: NegativeTable, cfg: InspectConfig) -> list[str]:
-    with_neg, without = [], []
+    """Scenes with negatives first, spread over logs, failure kinds and time: round-robin over logs, each log's
+    scenes in :func:`_log_order`; then the scenes without negatives (spread in time, round-robin over logs)."""
+    groups: dict[str, dict[str, list[str]]] = {}
+    without: dict[str, list[str]] = {}
     for sid in table.scene_ids:
-        (with_neg if len(table.record(sid)["dist_m"]) else without).append(sid)
-    chosen = with_neg + ([] if cfg.only_with_negatives else without)
-    return chosen[: cfg.max_scenes]
+        kinds = np.asarray(table.record(sid)["failure"]).astype(str)
+        log, _ = _scene_log_t0(sid)
+        if len(kinds):
+            names, counts = np.unique(kinds, return_counts=True)
+            groups.setdefault(log, {}).setdefault(str(names[np.argmax(counts)]), []).append(sid)
+        else:
+            without.setdefault(log, []).append(sid)
+
+    def spread(ids: list[str]) -> list[str]:
+        return [ids[i] for i in _spread_order([_scene_log_t0(x)[1] for x in ids])]
+
+    with_neg = _round_robin([_log_order(kinds, cfg.max_scenes) for _, kinds in sorted(groups.items())])
+    rest = [] if cfg.only_with_negatives else _round_robin([spread(v) for _, v in sorted(without.items())])
+    return (with_neg + rest)[: cfg.max_scenes]
 
 
 def _safe(scene_id: str) -> str:
@@ -134,7 +203,7 @@ def run_inspect(neg_dir: str | Path, out_dir: str | Path, cfg: InspectConfig, sc
 
 def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path, cfg: InspectConfig,
              scene: str | None) -> dict[str, Any]:
-    max_per_scene = int(table.manifest.get("config", {}).get("max_per_scene", 16))
+    mode = str(table.manifest.get("config", {}).get("mode", "v1"))
     if scene is not None:
         if scene not in table:
             raise ValueError(f"{neg_dir}: scene {scene!r} was not mined (try `dawam-pipeline info {neg_dir}`)")
@@ -144,11 +213,12 @@ def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path
             write_scene_mcap(p, sc, rec)
         else:
             p = out_dir / f"{_safe(scene)}.png"
-            atomic_write_bytes(p, png_bytes(render_scene(sc, rec, table.columns, size_px=cfg.size_px,
-                                                         range_m=cfg.range_m,
-                                 with_camera=cfg.with_camera)))
+            fail = analyse_failures(sc, rec)
+            bev, panel = render_scene_parts(sc, rec, table.columns, size_px=cfg.size_px, range_m=cfg.range_m,
+                                            with_camera=cfg.with_camera, fail=fail)
+            atomic_write_bytes(p, png_bytes(np.concatenate([bev, panel], axis=1)))
             atomic_write_text(out_dir / f"{_safe(scene)}.html",
-                              scene_page(scene, p.name, table_rows(rec, table.columns)))
+                              scene_page(scene, p.name, table_rows(rec, table.columns, fail), gallery=None))
         eprint(f"inspect: {len(rec['dist_m'])} negatives of {scene} -> {p}")
         return {"scene": scene, "files": [str(p)], "negatives": int(len(rec["dist_m"]))}
 
@@ -158,37 +228,48 @@ def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path
     for sid in progress(chosen, total=len(chosen), desc="inspect", unit="scene"):
         sc, rec = scenes.get(sid), table.record(sid)
         name = _safe(sid)
-        if cfg.format == "mcap":
+        fail = analyse_failures(sc, rec)
+        if cfg.format == "mcap" or cfg.with_mcap:
             p = out_dir / "mcap" / f"{name}.mcap"
-            write_scene_mcap(p, sc, rec)
+            write_scene_mcap(p, sc, rec, fail)
             files.append(str(p))
-            continue
-        img = render_scene(sc, rec, table.columns, size_px=cfg.size_px, range_m=cfg.range_m,
-                                 with_camera=cfg.with_camera)
-        atomic_write_bytes(out_dir / "scenes" / f"{name}.png", png_bytes(img))
+            if cfg.format == "mcap":
+                continue
+        bev, panel = render_scene_parts(sc, rec, table.columns, size_px=cfg.size_px, range_m=cfg.range_m,
+                                        with_camera=cfg.with_camera, fail=fail)
+        rows = table_rows(rec, table.columns, fail)
+        mcap_rel = f"../mcap/{name}.mcap" if cfg.with_mcap else None
+        atomic_write_bytes(out_dir / "scenes" / f"{name}.png", png_bytes(np.concatenate([bev, panel], axis=1)))
         atomic_write_text(out_dir / "scenes" / f"{name}.html",
-                          scene_page(sid, f"{name}.png", table_rows(rec, table.columns)))
-        th_h = int(round(img.shape[0] * cfg.thumb_px / img.shape[1]))
-        ok, buf = cv2.imencode(".jpg", cv2.resize(img, (cfg.thumb_px, th_h), interpolation=cv2.INTER_AREA),
-                               [cv2.IMWRITE_JPEG_QUALITY, 85])
+                          scene_page(sid, f"{name}.png", rows, mcap=mcap_rel))
+        thumb = render_thumbnail(sc, rec, fail, cfg.thumb_px, cfg.range_m)
+        ok, buf = cv2.imencode(".jpg", thumb, [cv2.IMWRITE_JPEG_QUALITY, 90])
         atomic_write_bytes(out_dir / "thumbs" / f"{name}.jpg", buf.tobytes())
         kinds = ", ".join(f"{k} {c}" for k, c in zip(*np.unique(rec["failure"], return_counts=True)))
+        links = f"<a href='scenes/{name}.html'>scene</a> · <a href='scenes/{name}.png'>PNG</a>"
+        if cfg.with_mcap:
+            links += f" · <a href='mcap/{name}.mcap'>MCAP</a>"
+        compact = [{k: r[k] for k in ("#", "kind", "d[m]", "t[s]", "NC", "DAC", "TTC", "EP", "PDMS")} for r in rows]
         cards.append(f"<div class='c'><a href='scenes/{name}.html'><img src='thumbs/{name}.jpg' width="
-                     f"{cfg.thumb_px}></a><br>{html.escape(sid)}<br>{len(rec['dist_m'])} negatives"
-                     f"{': ' + html.escape(kinds) if kinds else ''}</div>")
+                     f"{thumb.shape[1]} height={thumb.shape[0]} alt='{html.escape(sid)}'></a><br><b>{html.escape(sid)}"
+                     f"</b><br>{len(rec['dist_m'])} negatives{': ' + html.escape(kinds) if kinds else ''}<br>"
+                     f"{links}{html_table(compact[:9], small=True)}"
+                     f"{'<i>+ %d more in the scene page</i>' % (len(compact) - 9) if len(compact) > 9 else ''}"
+                     "</div>")
         files.append(str(out_dir / "scenes" / f"{name}.png"))
     summ = summarise(table)
     text = summary_table(summ)
     public = {k: v for k, v in summ.items() if not k.startswith("_")}
     if cfg.format == "png":
-        charts = write_charts(summ, out_dir / "charts", max_per_scene)
-        chart_html = "".join(f"<img src='charts/{p.name}'>" for p in charts)
+        charts = write_charts(summ, out_dir / "charts")
+        chart_html = "".join(f"<img src='charts/{p.name}' alt='{p.stem}'>" for p in charts)
         atomic_write_text(out_dir / "index.html", (
             "<!doctype html><html><head><meta charset='utf-8'><title>mined negatives</title>"
             f"<style>{GALLERY_CSS % cfg.thumb_px}</style></head><body>"
             f"<h2>Hard negatives: {html.escape(str(neg_dir))}</h2>"
-            f"<pre>{html.escape(text)}</pre>{chart_html}<p>{len(cards)} of {summ['scenes']} scenes shown "
-            f"(scenes with negatives first)</p><div class='g'>{''.join(cards)}</div></body></html>\n"))
+            f"<pre>{html.escape(text)}</pre><div class='charts'>{chart_html}</div><p>{len(cards)} of {summ['scenes']} "
+            f"scenes shown (scenes with negatives first, spread over logs, failure kinds and time; {mode} labels)"
+            f"</p><div class='g'>{''.join(cards)}</div></body></html>\n"))
         files += [str(p) for p in charts] + [str(out_dir / "index.html")]
     atomic_write_json(out_dir / "summary.json", public)
     print(text)

@@ -3,10 +3,16 @@
 Work unit = one shard (:mod:`pipeline.stages.runner`); the files are described in :mod:`pipeline.formats.labels`.
 A shard is relabelled when it, the trajectory set or the mode changed, or when its label files were deleted or
 altered. Before labelling, each shard is checked against the sha256 the shard manifest recorded for it.
+
+The ego footprint is an explicit choice (``ego``): ``log`` scores each scene with the dimensions of the vehicle that
+drove it (``Scene.ego_spec``: the Pacifica for NAVSIM and synthetic logs, the Ford Fusion for Argoverse 2);
+``pacifica`` scores every scene with NAVSIM's Pacifica (5.176 x 2.297 m), the **NAVSIM-identical** choice. The two
+differ only for logs whose vehicle is not a Pacifica (``docs/labels.md``, deliberate differences).
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -21,6 +27,9 @@ from pipeline.formats.labels import LABEL_FORMAT_VERSION
 from pipeline.formats.shard import ShardEntry, iter_shard, list_shards
 from pipeline.pdm import LabelCol, label_scenes
 from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
+from pipeline.types import PACIFICA, Scene
+
+EgoChoice = Literal["log", "pacifica"]
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -28,6 +37,9 @@ class LabelStageConfig:
     """Config of the label stage (``[label]`` table)."""
 
     mode: Literal["v1", "v2"] = field_help("v1 = NAVSIM v1.1 PDMS (default), v2 = EPDMS without EC", default="v1")
+    ego: EgoChoice = field_help(
+        "ego footprint: log = the logged vehicle's dimensions (each scene's ego_spec), pacifica = NAVSIM's Pacifica "
+        "for every scene (NAVSIM-identical)", default="log")
     split: str = field_help("label only this split (empty = all)", default="")
     workers: int = field_help("parallel workers (0 = inline)", default=0)
     backend: Literal["", "serial", "process", "ray"] = field_help(
@@ -37,6 +49,8 @@ class LabelStageConfig:
     def __post_init__(self) -> None:
         if self.workers < 0:
             raise ValueError("workers must be >= 0")
+        if self.ego not in ("log", "pacifica"):
+            raise ValueError(f"ego must be 'log' or 'pacifica', got {self.ego!r}")
 
 
 def load_trajectories(path: str | Path) -> np.ndarray:
@@ -66,6 +80,7 @@ class _Params:
     shard_sha256: str
     vocab_path: Path
     mode: str
+    ego: str = "log"
 
 
 def check_shard_hash(shard: ShardEntry, want: str) -> None:
@@ -75,10 +90,20 @@ def check_shard_hash(shard: ShardEntry, want: str) -> None:
                             "since convert; re-run convert)")
 
 
+def with_ego(scenes: list[Scene], ego: str) -> list[Scene]:
+    """The scenes as the labeler should see them under the ``ego`` choice (``log``: unchanged; ``pacifica``: every
+    scene's ``ego_spec`` replaced by NAVSIM's Pacifica)."""
+    if ego == "log":
+        return scenes
+    if ego == "pacifica":
+        return [dataclasses.replace(s, ego_spec=PACIFICA) for s in scenes]
+    raise ValueError(f"ego must be 'log' or 'pacifica', got {ego!r}")
+
+
 def _label_one(p: _Params, out: Outputs) -> dict[str, Any]:
     check_shard_hash(p.shard, p.shard_sha256)
     traj = load_trajectories(p.vocab_path)
-    scenes = list(iter_shard(p.shard.path, p.shard.num_scenes, p.shard.scene_ids))
+    scenes = with_ego(list(iter_shard(p.shard.path, p.shard.num_scenes, p.shard.scene_ids)), p.ego)
     vocab_labels, expert_labels = label_scenes(scenes, traj, p.mode)
     stem = p.shard.path.name.removesuffix(".tar")
     vocab_rel, expert_rel = f"labels/{p.shard.split}/{stem}.vocab.npy", f"labels/{p.shard.split}/{stem}.expert.npy"
@@ -89,6 +114,7 @@ def _label_one(p: _Params, out: Outputs) -> dict[str, Any]:
         "vocab_file": vocab_rel, "expert_file": expert_rel, "num_scenes": len(scenes),
         "scene_ids": [s.obs.scene_id for s in scenes],
         "expert_pdms_mean": float(expert_labels[:, LabelCol.PDMS].mean()) if len(scenes) else None,
+        "ego": p.ego,
     }
 
 
@@ -113,9 +139,9 @@ def run_label(shard_dir: str | Path, vocab: str | Path, out_dir: str | Path, cfg
         stem = s.path.name.removesuffix(".tar")
         units.append(Unit(name=str(s.path), record=f"labels/{s.split}/{stem}.done.json",
                           inputs=(("shard", str(s.path)), ("vocab", str(vocab))),
-                          params=_Params(s, hashes[rel], vocab, cfg.mode), key_extra={"split": s.split}))
+                          params=_Params(s, hashes[rel], vocab, cfg.mode, cfg.ego), key_extra={"split": s.split}))
     with stage_output(out_dir, "label"):
-        result = run_stage("label", out_dir, units, _label_one, config={"mode": cfg.mode},
+        result = run_stage("label", out_dir, units, _label_one, config={"mode": cfg.mode, "ego": cfg.ego},
                            format_version=LABEL_FORMAT_VERSION, workers=cfg.workers, backend=cfg.backend,
                            force=cfg.force, unit_word="shard")
         entries = result.summaries
