@@ -8,8 +8,9 @@ python3 -m pip install -q -e ".[dev]"
 # Never fails the script: no root, no apt, no network all just leave it uninstalled.
 if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
     if command -v apt-get >/dev/null 2>&1 && [ "$(id -u)" = "0" ]; then
-        (apt-get install -y -q chromium >/dev/null 2>&1 || \
-         (apt-get update -q >/dev/null 2>&1 && apt-get install -y -q chromium >/dev/null 2>&1) || true)
+        (timeout 300 apt-get install -y -q chromium >/dev/null 2>&1 || \
+         (timeout 300 apt-get update -q >/dev/null 2>&1 && timeout 300 apt-get install -y -q chromium >/dev/null 2>&1) \
+         || true)
     fi
 fi
 python3 -m ruff check .
