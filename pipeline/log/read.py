@@ -163,13 +163,28 @@ def _check_command_stamp(problems: Problems, m: _Msg) -> None:
                                                    "layout requires them equal)")
 
 
-def _check_ids(problems: Problems, topic: str, t: int, ent_id: str, pid: str, seen: set[str]) -> None:
-    """Map ids: non-empty, unique after the prefix is removed (``seen`` holds the stripped ids)."""
-    if not pid:
-        problems.add(topic, t, f"entity {ent_id!r}: empty id")
-    elif pid in seen:
-        problems.add(topic, t, f"entity {ent_id!r}: id {pid!r} is not unique once its prefix is removed")
-    seen.add(pid)
+class _MapIds:
+    """Checks the entity ids of one map message: unique as written, non-empty and unique once ``prefix`` is removed.
+    :meth:`strip` returns the map id of an entity (reporting problems as it goes)."""
+
+    def __init__(self, problems: Problems, topic: str, t: int, prefix: str):
+        self.problems, self.topic, self.t, self.prefix = problems, topic, t, prefix
+        self.seen: set[str] = set()
+        self.stripped: set[str] = set()
+
+    def strip(self, ent_id: str) -> str:
+        pid = ent_id[len(self.prefix):] if self.prefix and ent_id.startswith(self.prefix) else ent_id
+        if ent_id in self.seen:
+            self.problems.add(self.topic, self.t, f"duplicate entity id {ent_id!r}")
+            return pid
+        self.seen.add(ent_id)
+        if not pid:
+            self.problems.add(self.topic, self.t, f"entity {ent_id!r}: empty id")
+        elif pid in self.stripped:
+            self.problems.add(self.topic, self.t, f"entity {ent_id!r}: id {pid!r} is not unique once its prefix is "
+                                                  "removed")
+        self.stripped.add(pid)
+        return pid
 
 
 def _check_order(problems: Problems, topic: str, times_ns: np.ndarray, what: str = "") -> None:
@@ -208,16 +223,9 @@ def _read_polygons(problems: Problems, topic: str, msg: _Msg, prefix: str, defau
     t = msg.log_time_ns
     _check_entity_stamps(problems, topic, msg)
     out = []
-    seen: set[str] = set()
-    stripped: set[str] = set()
+    ids = _MapIds(problems, topic, t, prefix)
     for ent in msg.decoded.entities:
-        dup = ent.id in seen
-        if dup:
-            problems.add(topic, t, f"duplicate entity id {ent.id!r}")
-        seen.add(ent.id)
-        pid = ent.id[len(prefix):] if ent.id.startswith(prefix) else ent.id
-        if not dup:
-            _check_ids(problems, topic, t, ent.id, pid, stripped)
+        pid = ids.strip(ent.id)
         if not ent.lines:
             problems.add(topic, t, f"entity {ent.id!r} has no line primitive")
             continue
@@ -241,16 +249,9 @@ def _read_lanes(problems: Problems, msg: _Msg) -> tuple[Lane, ...]:
     topic, t = TOPIC_LANES, msg.log_time_ns
     _check_entity_stamps(problems, topic, msg)
     out = []
-    seen: set[str] = set()
-    stripped: set[str] = set()
+    lane_ids = _MapIds(problems, topic, t, "lane/")
     for ent in msg.decoded.entities:
-        dup = ent.id in seen
-        if dup:
-            problems.add(topic, t, f"duplicate entity id {ent.id!r}")
-        seen.add(ent.id)
-        lane_id = ent.id[len("lane/"):] if ent.id.startswith("lane/") else ent.id
-        if not dup:
-            _check_ids(problems, topic, t, ent.id, lane_id, stripped)
+        lane_id = lane_ids.strip(ent.id)
         if "," in lane_id:
             problems.add(topic, t, f"lane {ent.id!r}: lane ids must not contain a comma (successor lists are "
                                    "comma-separated)")
