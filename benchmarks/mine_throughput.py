@@ -1,13 +1,16 @@
-"""Hard-negative mining throughput on one core: scenes/s with a bank of >= 20,000 trajectories.
+"""Hard-negative mining throughput on one core: scenes/s with a bank of >= 20,000 trajectories, and worker scaling.
 
-Run: ``python benchmarks/mine_throughput.py`` (``--scenes 24 --bank 20000 --max-retrieved 512``; ``--shards DIR``
-mines an existing shard directory instead of synthetic scenes). Target: >= 20 scenes/s/core for up to 512 retrieved
-neighbours per scene.
+Run: ``python benchmarks/mine_throughput.py`` (``--scenes 48 --bank 20000 --max-retrieved 512 --repeat 3``;
+``--workers`` adds the 1- vs 2-worker comparison, ``--shards DIR`` mines an existing shard directory instead of
+synthetic scenes). Target: >= 30 scenes/s/core with up to 512 retrieved neighbours labelled per scene.
 
-Scenes come from ``pipeline.synth`` logs (camera off; a 1-pixel placeholder JPEG per pose time lets ``cut_scenes``
-keep them: mining never reads images). The bank holds every scene's expert plus a dense grid of lateral / progress /
-heading perturbations of it, so that most scenes have hundreds of entries within ``eps_geo``. Everything runs through
-``run_mine`` (workers=0); ``build_context``, ``score`` and retrieval are wrapped with timers to split the time.
+Scenes come from ``pipeline.sources.synth`` logs of every scenario (camera off; a 1-pixel placeholder JPEG per pose
+time lets ``cut_scenes`` keep them: mining never reads images). The bank holds every scene's expert plus a dense grid
+of lateral / progress / heading perturbations of it, so that most scenes have hundreds of entries within ``eps_geo``.
+Everything runs through the real stage, ``pipeline.stages.mine.run_mine``; retrieval, ``build_context`` and
+``score`` are wrapped with CPU timers to split the time (``score``'s own stage split is scaled to its CPU time).
+Times are process CPU seconds with one BLAS/OpenMP/torch thread, medians of ``--repeat`` runs; the worker
+comparison is wall time (it needs both cores), on a larger set of shards (``--workers-scenes``).
 """
 
 from __future__ import annotations
@@ -18,66 +21,48 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXP
     os.environ.setdefault(_v, "1")  # one core, before numpy loads its BLAS
 os.environ.setdefault("DAWAM_NO_PROGRESS", "1")
 
-import argparse
-import sys
-import tempfile
-import time
-from collections import defaultdict
-from pathlib import Path
+import argparse  # noqa: E402
+import sys  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+import tracemalloc  # noqa: E402
+from collections import defaultdict  # noqa: E402
+from pathlib import Path  # noqa: E402
 
-import numpy as np
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-import cv2  # noqa: E402
 import torch  # noqa: E402
 
 torch.set_num_threads(1)
+
+from label_throughput import _cpu_s, _report_run, synth_scenes  # noqa: E402
 
 import pipeline.pdm as pdm  # noqa: E402
 from bank.augment import augment_experts  # noqa: E402
 from bank.io import write_bank  # noqa: E402
 from bank.retrieval import Retriever  # noqa: E402
 from bank.schema import SourceKind  # noqa: E402
-from dawam_core.manifest import write_manifest
-from pipeline.formats.shard import iter_shard, list_shards, write_shard
-from pipeline.mining import MineConfig
-from pipeline.scenes import cut_scenes  # noqa: E402
-from pipeline.stages.mine import run_mine
+from pipeline.formats.shard import iter_shard, list_shards, write_shard_dir  # noqa: E402
+from pipeline.mining import MineConfig  # noqa: E402
+from pipeline.stages.mine import run_mine  # noqa: E402
 
-TIMES: dict[str, float] = defaultdict(float)
-
-
-def _timed(name: str, fn):
-    def wrapper(*a, **k):
-        t = time.perf_counter()
-        try:
-            return fn(*a, **k)
-        finally:
-            TIMES[name] += time.perf_counter() - t
-    return wrapper
+SCENARIOS = ("straight", "lane_change", "curve", "turn_left", "turn_right", "junction_straight", "stop_behind",
+             "ped_crossing")
+SPLIT = ("retrieval", "context", "simulation", "map", "collision", "ttc", "aggregation", "rest")
 
 
-def synthetic_shards(root: Path, num_scenes: int) -> Path:
-    from pipeline.sources.synth import SynthConfig, generate_log
-
-    ok, buf = cv2.imencode(".jpg", np.zeros((1, 1, 3), np.uint8))
-    jpeg = buf.tobytes()
-    cfg = SynthConfig(camera=False, duration_s=20.0)
-    entries, total, i = [], 0, 0
+def synthetic_shards(root: Path, num_scenes: int, per_shard: int = 8) -> Path:
+    """A shard directory of ``num_scenes`` synthetic scenes, ``per_shard`` per shard (one log each)."""
+    groups, total, i = [], 0, 0
     while total < num_scenes:
-        log = generate_log(0, i, cfg)
-        log = log.replace(image_time_ns=log.pose_time_ns.copy(), image_jpeg=(jpeg,) * len(log.pose_time_ns))
-        scenes, _ = cut_scenes(log)
-        scenes = scenes[: num_scenes - total]
-        rel = f"shards/train/{log.log_id}.tar"
-        write_shard(root / rel, scenes)
-        entries.append({"file": rel, "split": "train", "log_id": log.log_id, "num_scenes": len(scenes),
-                        "scene_ids": [s.obs.scene_id for s in scenes]})
-        total += len(scenes)
+        sc = synth_scenes(SCENARIOS[i % len(SCENARIOS)], index=i)[:min(per_shard, num_scenes - total)]
+        groups.append(("train", f"synth_{i:04d}", sc))
+        total += len(sc)
         i += 1
-    write_manifest(root, stage="convert", config={}, inputs={}, counts={}, extra={"shards": entries})
-    return root
+    return write_shard_dir(root, groups)
 
 
 def dense_bank(shard_dir: Path, out: Path, min_size: int) -> int:
@@ -99,40 +84,127 @@ def dense_bank(shard_dir: Path, out: Path, min_size: int) -> int:
     return len(p2)
 
 
+class _Timers:
+    """CPU-time wrappers around retrieval, ``build_context`` and ``score`` (installed once)."""
+
+    def __init__(self) -> None:
+        self.t: dict[str, float] = defaultdict(float)
+        self.candidates = 0
+        build, score, radius = pdm.build_context, pdm.score, Retriever.radius
+
+        def build_w(*a, **k):
+            c = time.process_time()
+            try:
+                return build(*a, **k)
+            finally:
+                self.t["context"] += time.process_time() - c
+
+        def score_w(ctx, cands, *a, **k):
+            c = time.process_time()
+            lab = score(ctx, cands, *a, **k)
+            cpu = time.process_time() - c
+            tm = lab.timings_s
+            wall = {s: float(tm.get(s, 0.0)) for s in ("simulation", "map", "collision", "ttc")}
+            f = cpu / tm["total"] if tm.get("total") else 1.0
+            for s, v in wall.items():
+                self.t[s] += v * f
+            self.t["aggregation"] += cpu - sum(wall.values()) * f
+            self.candidates += len(lab)
+            return lab
+
+        def radius_w(*a, **k):
+            c = time.process_time()
+            try:
+                return radius(*a, **k)
+            finally:
+                self.t["retrieval"] += time.process_time() - c
+
+        pdm.build_context, pdm.score, Retriever.radius = build_w, score_w, radius_w
+
+    def reset(self) -> None:
+        self.t.clear()
+        self.candidates = 0
+
+
+def mine_once(shard_dir: Path, bank_dir: Path, out: Path, cfg: MineConfig, timers: _Timers) -> dict:
+    timers.reset()
+    c0, w0 = time.process_time(), time.perf_counter()
+    man = run_mine(shard_dir, bank_dir, out, cfg)
+    cpu, wall = time.process_time() - c0, time.perf_counter() - w0
+    n = man["counts"]["scenes"]
+    row = {k: timers.t.get(k, 0.0) / n for k in SPLIT if k != "rest"}
+    row["rest"] = cpu / n - sum(row.values())
+    row.update(total=cpu / n, wall=wall / n, scenes=n, candidates=timers.candidates / n, counts=man["counts"])
+    return row
+
+
+def worker_scaling(root: Path, num_scenes: int, bank_min: int, max_retrieved: int) -> None:
+    """``run_mine`` inline vs 2 process workers (vs Ray on a local 2-CPU instance), wall time."""
+    shard_dir = synthetic_shards(root / "wshards", num_scenes)
+    bank_dir = root / "wbank"
+    dense_bank(shard_dir, bank_dir, bank_min)
+    runs = [("1 worker (inline)", {}), ("2 workers (process)", dict(workers=2))]
+    try:
+        import ray
+
+        runs.append(("2 workers (ray)", dict(workers=2, backend="ray")))
+    except ImportError:
+        ray = None
+    n_shards = len(list_shards(shard_dir))
+    print(f"mine stage, {num_scenes} scenes in {n_shards} shards, bank >= {bank_min}, wall time:")
+    base = None
+    for j, (label, kw) in enumerate(runs):
+        if kw.get("backend") == "ray" and not ray.is_initialized():
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        cpu0 = _cpu_s()
+        t = time.perf_counter()
+        run_mine(shard_dir, bank_dir, root / f"wneg{j}", MineConfig(max_retrieved=max_retrieved, force=True, **kw))
+        wall = time.perf_counter() - t
+        base = _report_run(label, j, num_scenes, wall, _cpu_s() - cpu0, base, kw.get("backend") == "ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--scenes", type=int, default=24, help="synthetic scenes to mine")
+    ap.add_argument("--scenes", type=int, default=48, help="synthetic scenes to mine")
     ap.add_argument("--bank", type=int, default=20000, help="minimum bank size")
     ap.add_argument("--max-retrieved", type=int, default=512)
+    ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--shards", type=Path, default=None, help="mine this shard directory instead")
+    ap.add_argument("--workers", action="store_true", help="also compare 1 vs 2 workers (wall time)")
+    ap.add_argument("--workers-only", action="store_true")
+    ap.add_argument("--workers-scenes", type=int, default=960)
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        shard_dir = args.shards or synthetic_shards(root / "shards", args.scenes)
-        n_bank = dense_bank(shard_dir, root / "bank", args.bank)
-        pdm.build_context = _timed("build_context", pdm.build_context)
-        pdm.score = _timed("score", pdm.score)
-        Retriever.radius = _timed("retrieval", Retriever.radius)
-        cfg = MineConfig(max_retrieved=args.max_retrieved)
-        t = time.perf_counter()
-        man = run_mine(shard_dir, root / "bank", root / "neg", cfg)
-        wall = time.perf_counter() - t
-    c = man["counts"]
-    n = c["scenes"]
-    per_scene = {k: v / max(n, 1) for k, v in TIMES.items()}
-    rest = wall / max(n, 1) - sum(per_scene.values())
-    print(f"bank {n_bank} trajectories; {n} scenes; mean labelled per scene: "
-          f"{c['bank_candidates'] / max(n, 1):.0f} bank + {c['perturb_candidates'] / max(n, 1):.0f} perturbed "
-          f"(max_retrieved {args.max_retrieved})")
-    print(f"negatives {c['negatives']} in {c['scenes_with_negatives']}/{n} scenes; per kind {c['per_kind']}")
-    print(f"throughput: {n / wall:.2f} scenes/s/core end to end "
-          f"({1000 * wall / max(n, 1):.1f} ms/scene)")
-    for k in ("retrieval", "build_context", "score"):
-        print(f"  {k:<14}{1000 * per_scene.get(k, 0.0):9.1f} ms/scene")
-    print(f"  {'rest':<14}{1000 * rest:9.1f} ms/scene  (shard decode, perturbation, selection, writing)")
-    no_ctx = wall - TIMES["build_context"]
-    print(f"without build_context: {n / max(no_ctx, 1e-9):.2f} scenes/s/core (target >= 20)")
+        if not args.workers_only:
+            shard_dir = args.shards or synthetic_shards(root / "shards", args.scenes)
+            n_bank = dense_bank(shard_dir, root / "bank", args.bank)
+            timers = _Timers()
+            cfg = MineConfig(max_retrieved=args.max_retrieved, force=True)
+            mine_once(shard_dir, root / "bank", root / "warm", cfg, timers)  # imports, bank load, caches
+            rows = [mine_once(shard_dir, root / "bank", root / f"neg{r}", cfg, timers) for r in range(args.repeat)]
+            med = {k: float(np.median([r[k] for r in rows])) for k in (*SPLIT, "total", "wall", "candidates")}
+            tracemalloc.start()
+            mine_once(shard_dir, root / "bank", root / "negmem", cfg, timers)
+            peak = tracemalloc.get_traced_memory()[1] / 2**20
+            tracemalloc.stop()
+            c = rows[0]["counts"]
+            n = rows[0]["scenes"]
+            print(f"bank {n_bank} trajectories; {n} scenes; labelled per scene: "
+                  f"{c['bank_candidates'] / n:.0f} bank + {c['perturb_candidates'] / n:.0f} perturbed + expert "
+                  f"(max_retrieved {args.max_retrieved}); negatives {c['negatives']} in "
+                  f"{c['scenes_with_negatives']}/{n} scenes, per kind {c['per_kind']}")
+            print(f"ms per scene (CPU, one core, median of {args.repeat}): "
+                  + ", ".join(f"{k} {1000 * med[k]:.1f}" for k in SPLIT))
+            labelling = med["total"] - med["retrieval"] - med["rest"]
+            print(f"throughput: {1 / med['total']:.1f} scenes/s/core ({1000 * med['total']:.1f} CPU ms/scene, "
+                  f"{1000 * med['wall']:.1f} ms wall), {med['candidates'] / labelling:,.0f} candidates/s in context + "
+                  f"scoring; peak traced memory {peak:.1f} MB (target >= 30 scenes/s/core)")
+        if args.workers or args.workers_only:
+            worker_scaling(root, args.workers_scenes, args.bank, args.max_retrieved)
 
 
 if __name__ == "__main__":

@@ -8,19 +8,25 @@ Box-box ``intersects`` (touching counts, as shapely's predicate in NAVSIM) is de
 3. every remaining pair goes to python-fcl: ``fcl.Box(length, width, h)`` with one height for every object, yaw-only
    rotation (quaternion ``[w, x, y, z]``), which reports exactly touching boxes as colliding.
 
-The NC and TTC loops run over time steps (and TTC projection offsets) in NAVSIM's order, vectorised over candidates
-and agents, each candidate keeping its own ignore lists, so the time-order semantics of NAVSIM hold.
+NAVSIM's NC and TTC loops run over time steps (and TTC projection offsets) with a per-candidate ignore list. Their
+semantics reduce to: every (candidate, agent) pair counts at most once, at its *first* contact while the candidate
+is still scored (an at-fault contact with an agent ends NC, any TTC violation ends TTC; every other contact puts the
+pair on the ignore list). So the loops here are event-driven: a windowed broadphase (candidate clusters, then
+candidates, against swept agent boxes) yields the (pair, step) entries whose bounding circles meet; per time window,
+each pair's entries are resolved in step order -- FCL is called only on a pair's earliest undecided entry, so FCL
+sees the same pairs as a step-by-step loop -- and the first contacts are classified exactly as NAVSIM does.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from typing import Callable
 
 import fcl
 import numpy as np
 
-from pipeline.pdm.geometry import FL, FR, box_corners, relative_angle_rad, segment_intersects_box
+from pipeline.pdm.geometry import FL, FR, EgoBoxes, box_corners, segment_intersects_box
 
 FCL_BOX_HEIGHT_M = 2.0  # one height for every box: the 3-D overlap is exactly the 2-D one
 _MARGIN_M = 1e-6
@@ -29,13 +35,18 @@ TTC_STOPPED_SPEED_MPS = 5e-3  # TTC is skipped below this ego speed
 AHEAD_DEG = 30.0
 BEHIND_DEG = 150.0
 TTC_OFFSETS = (0, 3, 6, 9)  # steps: np.arange(0, int(1.0 * 10), 3) in NAVSIM
+WINDOW_STEPS = 8  # broadphase time window
+CLUSTER = 32  # candidates per broadphase cluster
+CHUNK = 16384  # elements per vectorised pass over entries (temporaries of <= 128 kB stay in reused heap memory)
+_HIT, _MISS, _UNDECIDED = 1, 2, 3
+_QUICK_TOL_M = 1e-7  # extra gap of the trigonometry-free rejection (see _precheck)
 
 
 class FclNarrowphase:
     """Reusable python-fcl objects for box pairs; counts the calls it makes."""
 
     def __init__(self) -> None:
-        self._geoms: dict[tuple[float, float], fcl.CollisionObject] = {}
+        self._geoms: dict[tuple[float, float, int], fcl.CollisionObject] = {}
         self._req = fcl.CollisionRequest()
         self.calls = 0
 
@@ -51,18 +62,76 @@ class FclNarrowphase:
         """Exact verdicts for pair arrays (P,) with full lengths/widths; one FCL call per pair."""
         n = len(yaw1)
         out = np.zeros(n, bool)
+        l1, w1 = np.broadcast_to(l1, (n,)), np.broadcast_to(w1, (n,))
         q1 = np.stack([np.cos(yaw1 / 2), np.zeros(n), np.zeros(n), np.sin(yaw1 / 2)], -1)
         q2 = np.stack([np.cos(yaw2 / 2), np.zeros(n), np.zeros(n), np.sin(yaw2 / 2)], -1)
         t1 = np.concatenate([c1, np.zeros((n, 1))], -1)
         t2 = np.concatenate([c2, np.zeros((n, 1))], -1)
-        for i in range(n):
-            o1 = self._obj(float(l1[i]), float(w1[i]), 0)
-            o2 = self._obj(float(l2[i]), float(w2[i]), 1)
-            o1.setTransform(fcl.Transform(q1[i], t1[i]))
-            o2.setTransform(fcl.Transform(q2[i], t2[i]))
-            out[i] = fcl.collide(o1, o2, self._req, fcl.CollisionResult()) > 0
+        req, collide = self._req, fcl.collide
+        # Quaternion and translation set directly on the objects: the same transforms as fcl.Transform(q, t), without
+        # building an intermediate numpy array per pose.
+        for i, (a1, b1, a2, b2, r1, r2) in enumerate(zip(l1.tolist(), w1.tolist(), l2.tolist(), w2.tolist(),
+                                                          q1.tolist(), q2.tolist())):
+            o1 = self._obj(a1, b1, 0)
+            o2 = self._obj(a2, b2, 1)
+            o1.setQuatRotation(r1)
+            o1.setTranslation(t1[i])
+            o2.setQuatRotation(r2)
+            o2.setTranslation(t2[i])
+            out[i] = collide(o1, o2, req) > 0
         self.calls += n
         return out
+
+
+def _precheck(c1x, c1y, yaw1, cos1, sin1, hl1, hw1, c2x, c2y, yaw2, cos2, sin2, hl2, hw2, quick: bool = False
+              ) -> np.ndarray:
+    """The certain part of :func:`boxes_intersect` for pair arrays: HIT (inscribed circles overlap), MISS (bounding
+    circles apart, or a separating axis with a gap above the margin) or UNDECIDED (FCL decides).
+
+    ``quick``: first reject, without trigonometry, the pairs that the separating-axis test certainly rejects: the
+    relative angle's |cos| and |sin| are taken from the products of the headings' cos/sin (off by < 1e-9 for
+    headings below 1e6 rad) and the gap must exceed the margin by another 1e-7 m, far above any difference between
+    the two evaluations -- so exactly the same pairs come out MISS, at a fraction of the cost.
+    """
+    if quick and np.size(yaw1) and max(np.abs(yaw1).max(), np.abs(yaw2).max()) < 1e6:
+        d0, d1 = c2x - c1x, c2y - c1y
+        cr = np.abs(cos1 * cos2 + sin1 * sin2)
+        sr = np.abs(sin2 * cos1 - cos2 * sin1)
+        m = _MARGIN_M + _QUICK_TOL_M
+        far = ((np.abs(d0 * cos1 + d1 * sin1) > hl1 + hl2 * cr + hw2 * sr + m)
+               | (np.abs(-d0 * sin1 + d1 * cos1) > hw1 + hl2 * sr + hw2 * cr + m)
+               | (np.abs(d0 * cos2 + d1 * sin2) > hl2 + hl1 * cr + hw1 * sr + m)
+               | (np.abs(-d0 * sin2 + d1 * cos2) > hw2 + hl1 * sr + hw1 * cr + m))
+        near = np.nonzero(~far)[0]
+        status = np.full(d0.shape, _MISS, np.int8)
+        if near.size:
+            b = np.broadcast_to
+            status[near] = _precheck(c1x[near], c1y[near], yaw1[near], cos1[near], sin1[near],
+                                     b(hl1, d0.shape)[near], b(hw1, d0.shape)[near], c2x[near], c2y[near], yaw2[near],
+                                     cos2[near], sin2[near], hl2[near], hw2[near])
+        return status
+    d0, d1 = c2x - c1x, c2y - c1y
+    dist = np.hypot(d0, d1)
+    hit = dist < np.minimum(hl1, hw1) + np.minimum(hl2, hw2) - _MARGIN_M
+    maybe = ~hit & (dist <= np.hypot(hl1, hw1) + np.hypot(hl2, hw2) + _MARGIN_M)
+    status = np.where(hit, _HIT, _MISS).astype(np.int8)
+    idx = np.nonzero(maybe)[0]
+    if idx.size:
+        c, s = cos1[idx], sin1[idx]
+        dd0, dd1 = d0[idx], d1[idx]
+        rel = yaw2[idx] - yaw1[idx]
+        cr, sr = np.abs(np.cos(rel)), np.abs(np.sin(rel))
+        a1, b1 = np.broadcast_to(hl1, d0.shape)[idx], np.broadcast_to(hw1, d0.shape)[idx]
+        a2, b2 = hl2[idx], hw2[idx]
+        along = np.abs(dd0 * c + dd1 * s)
+        across = np.abs(-dd0 * s + dd1 * c)
+        co2, si2 = cos2[idx], sin2[idx]
+        along2 = np.abs(dd0 * co2 + dd1 * si2)
+        across2 = np.abs(-dd0 * si2 + dd1 * co2)
+        sep = ((along > a1 + a2 * cr + b2 * sr + _MARGIN_M) | (across > b1 + a2 * sr + b2 * cr + _MARGIN_M)
+               | (along2 > a2 + a1 * cr + b1 * sr + _MARGIN_M) | (across2 > b2 + a1 * sr + b1 * cr + _MARGIN_M))
+        status[idx[~sep]] = _UNDECIDED
+    return status
 
 
 def boxes_intersect(c1: np.ndarray, yaw1: np.ndarray, hl1, hw1, c2: np.ndarray, yaw2: np.ndarray, hl2, hw2,
@@ -72,26 +141,10 @@ def boxes_intersect(c1: np.ndarray, yaw1: np.ndarray, hl1, hw1, c2: np.ndarray, 
     p = len(yaw1)
     hl1, hw1 = np.broadcast_to(hl1, (p,)), np.broadcast_to(hw1, (p,))
     hl2, hw2 = np.broadcast_to(hl2, (p,)), np.broadcast_to(hw2, (p,))
-    d = c2 - c1
-    dist = np.hypot(d[:, 0], d[:, 1])
-    out = dist < np.minimum(hl1, hw1) + np.minimum(hl2, hw2) - _MARGIN_M  # inscribed circles overlap: certain hit
-    maybe = ~out & (dist <= np.hypot(hl1, hw1) + np.hypot(hl2, hw2) + _MARGIN_M)
-    idx = np.nonzero(maybe)[0]
-    if idx.size:
-        # Separating-axis rejection on all four box axes (certain when the gap exceeds the margin).
-        c, s = np.cos(yaw1[idx]), np.sin(yaw1[idx])
-        dd = d[idx]
-        rel = yaw2[idx] - yaw1[idx]
-        cr, sr = np.abs(np.cos(rel)), np.abs(np.sin(rel))
-        a1, b1, a2, b2 = hl1[idx], hw1[idx], hl2[idx], hw2[idx]
-        along = np.abs(dd[:, 0] * c + dd[:, 1] * s)
-        across = np.abs(-dd[:, 0] * s + dd[:, 1] * c)
-        co2, si2 = np.cos(yaw2[idx]), np.sin(yaw2[idx])
-        along2 = np.abs(dd[:, 0] * co2 + dd[:, 1] * si2)
-        across2 = np.abs(-dd[:, 0] * si2 + dd[:, 1] * co2)
-        sep = ((along > a1 + a2 * cr + b2 * sr + _MARGIN_M) | (across > b1 + a2 * sr + b2 * cr + _MARGIN_M)
-               | (along2 > a2 + a1 * cr + b1 * sr + _MARGIN_M) | (across2 > b2 + a1 * sr + b1 * cr + _MARGIN_M))
-        idx = idx[~sep]
+    status = _precheck(c1[:, 0], c1[:, 1], yaw1, np.cos(yaw1), np.sin(yaw1), hl1, hw1, c2[:, 0], c2[:, 1], yaw2,
+                       np.cos(yaw2), np.sin(yaw2), hl2, hw2)
+    out = status == _HIT
+    idx = np.nonzero(status == _UNDECIDED)[0]
     if idx.size:
         out[idx] = narrow.collide(c1[idx], yaw1[idx], 2 * hl1[idx], 2 * hw1[idx], c2[idx], yaw2[idx], 2 * hl2[idx],
                                   2 * hw2[idx])
@@ -124,61 +177,259 @@ class AgentTracks:
     def num_agents(self) -> int:
         return int(self.valid.shape[1])
 
-    @property
+    @cached_property
     def radius(self) -> np.ndarray:
         return np.hypot(self.half_length, self.half_width)
 
+    @cached_property
+    def live(self) -> np.ndarray:
+        """Columns valid in at least one frame."""
+        return np.flatnonzero(self.valid.any(axis=0))
 
-class WindowCuller:
-    """Conservative broadphase over time windows: for each window of steps, the (candidate, agent) pairs whose
-    swept centre boxes (expanded by both bounding radii) overlap; per step only those pairs get the circle test.
+    @cached_property
+    def transposed(self) -> dict[str, np.ndarray]:
+        """(L, F + pad) per live agent: centre, bounding radius and validity, frames padded with invalid entries so
+        that window slices past the last frame need no clipping."""
+        live, pad = self.live, WINDOW_STEPS + max(TTC_OFFSETS) + 1
+        f = self.num_frames
 
-    ``ego_lo``/``ego_hi`` (K, S, 2) bound the ego box centres queried at step t; they are checked against agent frames
-    ``t .. t + max_offset`` (TTC projections; NC: 0).
-    """
+        def tr(x, fill):
+            out = np.full((live.size, f + pad), fill, dtype=x.dtype)
+            out[:, :f] = x[:, live].T
+            return out
 
-    def __init__(self, ego_lo: np.ndarray, ego_hi: np.ndarray, ego_r: float, tracks: AgentTracks, steps: int,
-                 max_offset: int = 0, window: int = 8):
-        self.ego_r, self.tracks, self.window = ego_r, tracks, window
-        self._radius = tracks.radius
-        self.steps = max(0, min(steps, tracks.num_frames))
-        self._pairs: list[tuple[np.ndarray, np.ndarray]] = []
-        if self.steps == 0:
-            return
-        starts = np.arange(0, self.steps, window)
-        emin = np.minimum.reduceat(ego_lo[:, :self.steps], starts, axis=1) - ego_r - _MARGIN_M  # (K, W, 2)
-        emax = np.maximum.reduceat(ego_hi[:, :self.steps], starts, axis=1) + ego_r + _MARGIN_M
+        return {"cx": tr(self.center_xy[..., 0], 0.0), "cy": tr(self.center_xy[..., 1], 0.0),
+                "r": tr(self.radius, 0.0), "valid": tr(self.valid, False), "yaw": tr(self.yaw, 0.0),
+                "cos": tr(np.cos(self.yaw), 1.0), "sin": tr(np.sin(self.yaw), 0.0), "hl": tr(self.half_length, 0.0),
+                "hw": tr(self.half_width, 0.0)}
+
+    @cached_property
+    def flat(self) -> dict[str, np.ndarray]:
+        """Contiguous (F * N,) per-frame arrays for gathers at ``frame * N + agent``."""
+        c = self.center_xy
+        return {"cx": np.ascontiguousarray(c[..., 0]).ravel(), "cy": np.ascontiguousarray(c[..., 1]).ravel(),
+                "yaw": self.yaw.ravel(), "cos": np.cos(self.yaw).ravel(), "sin": np.sin(self.yaw).ravel(),
+                "hl": self.half_length.ravel(), "hw": self.half_width.ravel(), "r": self.radius.ravel(),
+                "valid": self.valid.ravel()}
+
+    def window_bounds(self, starts: np.ndarray, stop: int, extra_frames: int) -> tuple[np.ndarray, ...]:
+        """Per window ``[w0, min(w0 + WINDOW_STEPS, stop) + extra_frames)`` and live agent: centre bounds expanded by
+        the largest bounding radius in the window, (W, L) each (xmin, ymin, xmax, ymax); invalid: empty."""
         big = 1e18
-        rad = np.where(tracks.valid, tracks.radius, 0.0)
-        lo_all = np.where(tracks.valid[..., None], tracks.center_xy, big)
-        hi_all = np.where(tracks.valid[..., None], tracks.center_xy, -big)
-        for w, w0 in enumerate(starts):
-            fr = slice(w0, min(w0 + window, self.steps) + max_offset)
+        live = self.live
+        v = self.valid[:, live]
+        rad = np.where(v, self.radius[:, live], 0.0)
+        c = self.center_xy[:, live]
+        lo_x, lo_y = np.where(v, c[..., 0], big), np.where(v, c[..., 1], big)
+        hi_x, hi_y = np.where(v, c[..., 0], -big), np.where(v, c[..., 1], -big)
+        out = [np.empty((len(starts), len(live))) for _ in range(4)]
+        for w, w0 in enumerate(starts.tolist()):
+            fr = slice(w0, min(w0 + WINDOW_STEPS, stop) + extra_frames)
             r = rad[fr].max(0)
-            amin = lo_all[fr].min(0) - r[:, None]
-            amax = hi_all[fr].max(0) + r[:, None]
-            ov = ((emin[:, w, None, 0] <= amax[None, :, 0]) & (emax[:, w, None, 0] >= amin[None, :, 0])
-                  & (emin[:, w, None, 1] <= amax[None, :, 1]) & (emax[:, w, None, 1] >= amin[None, :, 1]))
-            self._pairs.append(np.nonzero(ov))
+            out[0][w] = lo_x[fr].min(0) - r
+            out[1][w] = lo_y[fr].min(0) - r
+            out[2][w] = hi_x[fr].max(0) + r
+            out[3][w] = hi_y[fr].max(0) + r
+        return tuple(out)
 
-    def pairs(self, t: int, ego_c: np.ndarray, frame: int, active: np.ndarray, allowed: np.ndarray,
-              ego_v: np.ndarray | None = None, dt_s: float = 0.0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Pairs (k, n) whose bounding circles touch, and their ego centres (P, 2).
 
-        Ego centres are ``ego_c[k, t] + ego_v[k, t] * dt_s`` (TTC projection; ``ego_v`` None: no shift) against the
-        agents at ``frame``; ``active`` (K,) and ``allowed`` (K, N) filter.
-        """
-        if t >= self.steps or frame >= self.tracks.num_frames:
-            e = np.zeros(0, np.int64)
-            return e, e, np.zeros((0, 2))
-        k, n = self._pairs[t // self.window]
-        keep = active[k] & allowed[k, n] & self.tracks.valid[frame, n]
-        k, n = k[keep], n[keep]
-        c = ego_c[k, t] if ego_v is None else ego_c[k, t] + ego_v[k, t] * dt_s
-        d = c - self.tracks.center_xy[frame, n]
-        lim = self.ego_r + self._radius[frame, n] + _MARGIN_M
-        keep = d[:, 0] * d[:, 0] + d[:, 1] * d[:, 1] <= lim * lim
-        return k[keep], n[keep], c[keep]
+def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    owner = np.repeat(np.arange(len(counts)), counts)
+    return owner, np.arange(owner.size) - (np.cumsum(counts) - counts)[owner]
+
+
+def _cluster_order(ego: EgoBoxes) -> np.ndarray:
+    """Candidates sorted so that consecutive ones end close together (a Morton order of the final box centre, 4 m
+    cells): clusters of consecutive candidates then have tight swept boxes."""
+    x, y = ego.cx[:, -1], ego.cy[:, -1]
+    ix = np.clip(np.floor((x - x.min()) / 4.0), 0, 65535).astype(np.uint64)
+    iy = np.clip(np.floor((y - y.min()) / 4.0), 0, 65535).astype(np.uint64)
+    code = np.zeros(len(x), np.uint64)
+    for b in range(16):
+        code |= ((ix >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
+        code |= ((iy >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
+    return np.argsort(code, kind="stable")
+
+
+def _window_pairs(lo_x, lo_y, hi_x, hi_y, steps: int, ego_r: float, agents: tuple[np.ndarray, ...],
+                  order: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(window, candidate, live-agent index) of every pair whose swept boxes meet in a window, grouped by window.
+
+    ``lo_*``/``hi_*`` (K, S): per step bounds of the queried ego box centres; ``agents``: live agents' window bounds.
+    The candidate-level test is that of a dense (candidate x agent) check; clusters of :data:`CLUSTER` consecutive
+    candidates of ``order`` are tested first with the exact union of their members' bounds.
+    """
+    starts = np.arange(0, steps, WINDOW_STEPS)
+    emin_x = np.minimum.reduceat(lo_x[:, :steps], starts, axis=1) - ego_r - _MARGIN_M  # (K, W)
+    emin_y = np.minimum.reduceat(lo_y[:, :steps], starts, axis=1) - ego_r - _MARGIN_M
+    emax_x = np.maximum.reduceat(hi_x[:, :steps], starts, axis=1) + ego_r + _MARGIN_M
+    emax_y = np.maximum.reduceat(hi_y[:, :steps], starts, axis=1) + ego_r + _MARGIN_M
+    amin_x, amin_y, amax_x, amax_y = agents
+    kk = lo_x.shape[0]
+    gstart = np.arange(0, kk, CLUSTER)
+    gx0 = np.minimum.reduceat(emin_x[order], gstart, axis=0).T[:, :, None]  # (W, G, 1)
+    gy0 = np.minimum.reduceat(emin_y[order], gstart, axis=0).T[:, :, None]
+    gx1 = np.maximum.reduceat(emax_x[order], gstart, axis=0).T[:, :, None]
+    gy1 = np.maximum.reduceat(emax_y[order], gstart, axis=0).T[:, :, None]
+    ov = ((gx0 <= amax_x[:, None]) & (gx1 >= amin_x[:, None]) & (gy0 <= amax_y[:, None])
+          & (gy1 >= amin_y[:, None]))  # (W, G, L)
+    w, g, a = np.nonzero(ov)
+    i, j = _expand(np.minimum(CLUSTER, kk - gstart)[g])
+    w, a = w[i], a[i]
+    k = order[gstart[g[i]] + j]
+    keep = ((emin_x[k, w] <= amax_x[w, a]) & (emax_x[k, w] >= amin_x[w, a]) & (emin_y[k, w] <= amax_y[w, a])
+            & (emax_y[k, w] >= amin_y[w, a]))
+    return w[keep], k[keep], a[keep]
+
+
+@dataclass
+class _Entries:
+    """(candidate, agent, step, frame) entries that may be contacts (bounding circles meet and no certain
+    separation), with the queried ego centre and the certain part of the box test (HIT or UNDECIDED)."""
+
+    k: np.ndarray
+    n: np.ndarray  # scene agent column
+    a: np.ndarray  # live agent index
+    t: np.ndarray
+    f: np.ndarray
+    qx: np.ndarray
+    qy: np.ndarray
+    key: np.ndarray  # order of the entry within its pair: step (NC) or step * 4 + offset index (TTC)
+    status: np.ndarray
+    group: np.ndarray  # start offsets of the pairs' contiguous entry blocks (+ total at the end)
+
+    FIELDS = ("k", "n", "a", "t", "f", "qx", "qy", "key", "status")
+
+    @staticmethod
+    def concat(parts: list[_Entries]) -> _Entries:
+        base = np.cumsum([0] + [p.k.size for p in parts])
+        grp = np.concatenate([[0]] + [p.group[1:] + b for p, b in zip(parts, base[:-1])]).astype(np.int64)
+        return _Entries(*(np.concatenate([getattr(p, f) for p in parts]) for f in _Entries.FIELDS), grp)
+
+
+class _Scorer:
+    """Shared state of one NC or TTC pass: the ego boxes, the agents' flat arrays, FCL and the consumed pairs."""
+
+    def __init__(self, ego: EgoBoxes, tracks: AgentTracks, narrow: FclNarrowphase):
+        self.ego, self.tracks, self.narrow = ego, tracks, narrow
+        self.a = tracks.flat
+        self.nn = tracks.num_agents
+        self.kk, self.ss = ego.speed.shape
+        self.ego_r = ego.radius
+        self.found = np.zeros((self.kk, len(tracks.live)), bool)  # pair consumed (first contact happened)
+        self.stop_key = np.full(self.kk, np.iinfo(np.int64).max)  # key of the candidate's end (NC 0 / TTC 0)
+
+    def entries(self, k: np.ndarray, a: np.ndarray, t0: int, t1: int, offsets: tuple[int, ...],
+                moving: np.ndarray | None, dir_x: np.ndarray | None, dir_y: np.ndarray | None) -> _Entries:
+        """Window pairs (candidate ``k``, live agent ``a``) x steps ``t0 .. t1-1`` x ``offsets``: the entries with a
+        valid frame whose bounding circles meet and whose boxes are not certainly apart, grouped by pair, in
+        (step, offset) order; in cache-sized pieces (no page-faulting churn of big temporaries)."""
+        step = max(1, CHUNK // max(1, (t1 - t0) * len(offsets)))
+        parts = [self._entries(k[lo:lo + step], a[lo:lo + step], t0, t1, offsets, moving, dir_x, dir_y)
+                 for lo in range(0, max(k.size, 1), step)]
+        return parts[0] if len(parts) == 1 else _Entries.concat(parts)
+
+    def _entries(self, k: np.ndarray, a: np.ndarray, t0: int, t1: int, offsets: tuple[int, ...],
+                 moving: np.ndarray | None, dir_x: np.ndarray | None, dir_y: np.ndarray | None) -> _Entries:
+        n_off = len(offsets)
+        tp = self.tracks.transposed
+        eg = self.ego
+        ex, ey = eg.cx[k, t0:t1], eg.cy[k, t0:t1]  # (P, W)
+        ok_e = moving[k, t0:t1] if moving is not None else None
+        masks, qs = [], []
+        for off in offsets:
+            fr = slice(t0 + off, t1 + off)
+            if off and dir_x is not None:
+                dt = off * 0.1
+                qx, qy = ex + dir_x[k, t0:t1] * dt, ey + dir_y[k, t0:t1] * dt
+            else:
+                qx, qy = ex, ey
+            dx, dy = qx - tp["cx"][a, fr], qy - tp["cy"][a, fr]
+            lim = self.ego_r + tp["r"][a, fr] + _MARGIN_M
+            m = tp["valid"][a, fr] & (dx * dx + dy * dy <= lim * lim)
+            if ok_e is not None:
+                m &= ok_e
+            masks.append(m)
+            qs.append((qx, qy))
+        mask = np.stack(masks, -1) if n_off > 1 else masks[0][..., None]  # (P, W, n_off)
+        p, j, oi = np.nonzero(mask)
+        if n_off > 1:
+            qx = np.stack([q[0] for q in qs], -1)[p, j, oi]
+            qy = np.stack([q[1] for q in qs], -1)[p, j, oi]
+        else:
+            qx, qy = qs[0][0][p, j], qs[0][1][p, j]
+        t = t0 + j
+        f = t + np.asarray(offsets)[oi]
+        ap = a[p]
+        kt = k[p] * self.ss + t  # flat (candidate, step) and (agent, frame) indices: 1-D takes
+        af = ap * tp["cx"].shape[1] + f
+        take = np.take
+        status = _precheck(qx, qy, take(eg.yaw, kt), take(eg.cos, kt), take(eg.sin, kt), eg.half_length,
+                           eg.half_width, take(tp["cx"], af), take(tp["cy"], af), take(tp["yaw"], af),
+                           take(tp["cos"], af), take(tp["sin"], af), take(tp["hl"], af), take(tp["hw"], af),
+                           quick=True)
+        keep = np.nonzero(status != _MISS)[0]
+        p = p[keep]
+        cnt = np.bincount(p, minlength=k.size)
+        grp = np.concatenate([[0], np.cumsum(cnt[cnt > 0])]).astype(np.int64)
+        t, oi, ap = t[keep], oi[keep], ap[keep]
+        return _Entries(k[p], self.tracks.live[ap], ap, t, f[keep], qx[keep], qy[keep], t * n_off + oi,
+                        status[keep], grp)
+
+    def fcl(self, e: _Entries, idx: np.ndarray) -> np.ndarray:
+        a, eg = self.a, self.ego
+        fn = e.f[idx] * self.nn + e.n[idx]
+        kt = e.k[idx] * self.ss + e.t[idx]
+        ones = np.ones(idx.size)
+        return self.narrow.collide(np.stack([e.qx[idx], e.qy[idx]], -1), eg.yaw.ravel()[kt],
+                                   2 * (eg.half_length * ones), 2 * (eg.half_width * ones),
+                                   np.stack([a["cx"][fn], a["cy"][fn]], -1), a["yaw"][fn], 2 * a["hl"][fn],
+                                   2 * a["hw"][fn])
+
+    def resolve(self, e: _Entries, classify: Callable[[_Entries, np.ndarray], tuple[np.ndarray, dict]]
+                ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, dict]]:
+        """First contact of each pair in ``e`` (entries grouped by pair, in key order) while its candidate is still
+        scored, as (candidate, agent, step, fields) arrays; ``classify(e, idx)`` returns (ends the candidate?,
+        fields) for first-contact entries ``idx``."""
+        out: list[tuple[np.ndarray, np.ndarray, np.ndarray, dict]] = []
+        if e.k.size == 0:
+            return out
+        status = e.status
+        gs, ge = e.group[:-1], e.group[1:]
+        cur = gs.copy()
+        act = np.arange(gs.size)
+        first_key = np.empty(self.kk, np.int64)
+        while act.size:
+            idx = cur[act]
+            live = e.key[idx] <= self.stop_key[e.k[idx]]
+            act, idx = act[live], idx[live]
+            # Step order per candidate: only each candidate's earliest pending entries, so that a contact that ends
+            # the candidate is known before its later entries would call FCL.
+            kq, keyq = e.k[idx], e.key[idx]
+            first_key[kq] = np.iinfo(np.int64).max
+            np.minimum.at(first_key, kq, keyq)
+            now = keyq == first_key[kq]
+            wait = act[~now]
+            act, idx = act[now], idx[now]
+            und = np.nonzero(status[idx] == _UNDECIDED)[0]
+            if und.size:
+                hit = self.fcl(e, idx[und])
+                status[idx[und]] = np.where(hit, _HIT, _MISS)
+            st = status[idx]
+            hit = st == _HIT
+            if hit.any():
+                hi = idx[hit]
+                stop, fields = classify(e, hi)
+                self.found[e.k[hi], e.a[hi]] = True
+                sk, skey = e.k[hi[stop]], e.key[hi[stop]]
+                np.minimum.at(self.stop_key, sk, skey)
+                out.append((e.k[hi], e.n[hi], e.t[hi], fields | {"stop": stop}))
+            nxt = ~hit & (st == _MISS)
+            # a missed entry: the pair's next entry (if any) is tried in the next round
+            act = act[nxt]
+            cur[act] += 1
+            act = np.concatenate([wait, act[cur[act] < ge[act]]])
+        return out
 
 
 @dataclass
@@ -190,70 +441,90 @@ class CollisionResult:
     agent: np.ndarray  # (K,) agent index of the first at-fault collision, -1 = none
 
 
-def no_at_fault_collision(rear_xyh: np.ndarray, speed_mps: np.ndarray, ego_center: np.ndarray, ego_corners: np.ndarray,
-                          ego_hl: float, ego_hw: float, tracks: AgentTracks, non_drivable: np.ndarray,
+def no_at_fault_collision(ego: EgoBoxes, tracks: AgentTracks, non_drivable: np.ndarray,
                           multiple_lanes: Callable[[np.ndarray, np.ndarray], np.ndarray],
                           narrow: FclNarrowphase) -> CollisionResult:
     """NAVSIM's ``_calculate_no_at_fault_collision`` for K candidates over S = 41 steps.
 
-    ``rear_xyh`` (K, S, 3), ``speed_mps`` (K, S) = hypot(vx, vy), ``ego_center`` (K, S, 2), ``ego_corners``
-    (K, S, 4, 2), ``non_drivable`` (K, S) bool; ``multiple_lanes(k, t)`` evaluates the MULTIPLE_LANES flag lazily for
-    pair arrays (only lateral contacts need it).
+    ``non_drivable`` (K, S) bool; ``multiple_lanes(k, t)`` evaluates the MULTIPLE_LANES flag lazily for pair arrays
+    (only lateral contacts need it).
     """
-    kk, ss = speed_mps.shape
-    nn = tracks.num_agents
+    kk, ss = ego.speed.shape
     nc = np.ones(kk)
     step = np.full(kk, np.inf)
     agent = np.full(kk, -1, np.int64)
-    allowed = np.ones((kk, nn), bool)  # False: on the ignore list, or nothing left to learn from this pair
-    ego_r = float(np.hypot(ego_hl, ego_hw))
-    yaw = rear_xyh[..., 2]
-    culler = WindowCuller(ego_center, ego_center, ego_r, tracks, ss)
-    for t in range(min(ss, tracks.num_frames)):
-        # NC 0 is final: later contacts cannot change NC or the first step.
-        k, n, ck = culler.pairs(t, ego_center, t, nc > 0.0, allowed)
-        if k.size == 0:
-            continue
-        hit = boxes_intersect(ck, yaw[k, t], ego_hl, ego_hw, tracks.center_xy[t, n], tracks.yaw[t, n],
-                              tracks.half_length[t, n], tracks.half_width[t, n], narrow)
-        k, n = k[hit], n[hit]
-        if k.size == 0:
-            continue
-        ego_stopped = speed_mps[k, t] <= STOPPED_SPEED_MPS
+    steps = max(0, min(ss, tracks.num_frames))
+    if steps == 0 or tracks.live.size == 0 or kk == 0:
+        return CollisionResult(nc=nc, step=step, agent=agent)
+    sc = _Scorer(ego, tracks, narrow)
+    a = tracks.flat
+    behind_rad = np.deg2rad(BEHIND_DEG)
+
+    def classify(e: _Entries, idx: np.ndarray) -> tuple[np.ndarray, dict]:
+        k, n, t = e.k[idx], e.n[idx], e.t[idx]
+        kt = k * ss + t
+        fn = t * sc.nn + n
+        ego_stopped = ego.speed.ravel()[kt] <= STOPPED_SPEED_MPS
         track_stopped = tracks.stopped[n]
-        ang = relative_angle_rad(rear_xyh[k, t, :2], yaw[k, t], tracks.center_xy[t, n])
+        ang = _relative_angle(ego, kt, a["cx"][fn], a["cy"][fn])
         with np.errstate(invalid="ignore"):
-            behind = ang > np.deg2rad(BEHIND_DEG)
-        abox = box_corners(tracks.center_xy[t, n], tracks.yaw[t, n], tracks.half_length[t, n], tracks.half_width[t, n])
-        front = segment_intersects_box(ego_corners[k, t, FL], ego_corners[k, t, FR], abox)
+            behind = ang > behind_rad
+        abox = box_corners(np.stack([a["cx"][fn], a["cy"][fn]], -1), a["yaw"][fn], a["hl"][fn], a["hw"][fn])
+        front = segment_intersects_box(np.stack(ego.corner(FL, k, t), -1), np.stack(ego.corner(FR, k, t), -1), abox)
         at_fault = ~ego_stopped & (track_stopped | (~behind & front))
         lateral = ~ego_stopped & ~track_stopped & ~behind & ~front
         if lateral.any():
             li = np.nonzero(lateral)[0]
-            bad = non_drivable[k[li], t] | multiple_lanes(k[li], np.full(li.size, t))
+            bad = non_drivable[k[li], t[li]] | multiple_lanes(k[li], t[li])
             at_fault[li[bad]] = True
-        # Not at fault: onto the ignore list for the rest of NC.
-        allowed[k[~at_fault], n[~at_fault]] = False
-        if at_fault.any():
-            fk, fn = k[at_fault], n[at_fault]
-            val = np.where(tracks.is_agent_type[fn], 0.0, 0.5)
-            # Lowest value first so that the recorded agent is the worst contact at the first at-fault step.
-            order = np.lexsort((fn, val, fk))
-            fk, fn, val = fk[order], fn[order], val[order]
-            first = np.ones(fk.size, bool)
-            first[1:] = fk[1:] != fk[:-1]
-            uk, un, uv = fk[first], fn[first], val[first]
-            new_first = ~np.isfinite(step[uk])
-            agent[uk[new_first]] = un[new_first]
-            step[uk] = np.minimum(step[uk], t)
-            nc[uk] = np.minimum(nc[uk], uv)
-            # An at-fault static contact repeats the same 0.5 later: nothing new to learn from that pair.
-            allowed[fk, fn] = False
+        val = np.where(tracks.is_agent_type[n], 0.0, 0.5)
+        return at_fault & (val == 0.0), {"at_fault": at_fault, "val": val}
+
+    starts = np.arange(0, steps, WINDOW_STEPS)
+    order = _cluster_order(ego)
+    w, wk, wa = _window_pairs(ego.cx, ego.cy, ego.cx, ego.cy, steps, sc.ego_r, tracks.window_bounds(starts, steps, 0),
+                              order)
+    bounds = np.searchsorted(w, np.arange(len(starts) + 1))
+    events = []
+    for wi, t0 in enumerate(starts.tolist()):
+        pk, pa = wk[bounds[wi]:bounds[wi + 1]], wa[bounds[wi]:bounds[wi + 1]]
+        keep = ~sc.found[pk, pa] & (sc.stop_key[pk] >= t0)
+        ent = sc.entries(pk[keep], pa[keep], t0, min(t0 + WINDOW_STEPS, steps), (0,), None, None, None)
+        events += sc.resolve(ent, classify)
+    if events:
+        k = np.concatenate([ev[0] for ev in events])
+        n = np.concatenate([ev[1] for ev in events])
+        t = np.concatenate([ev[2] for ev in events])
+        fault = np.concatenate([ev[3]["at_fault"] for ev in events])
+        val = np.concatenate([ev[3]["val"] for ev in events])
+        # Only contacts while the candidate was still scored: up to (and including) its first NC-0 step.
+        eff = fault & (t <= sc.stop_key[k])
+        k, n, t, val = k[eff], n[eff], t[eff], val[eff]
+        if k.size:
+            np.minimum.at(step, k, t.astype(np.float64))
+            np.minimum.at(nc, k, val)
+            # The recorded agent: at the first at-fault step, the lowest NC value, then the lowest agent index.
+            first = t == step[k]
+            fk, fn, fv = k[first], n[first], val[first]
+            o = np.lexsort((fn, fv, fk))
+            fk, fn = fk[o], fn[o]
+            head = np.ones(fk.size, bool)
+            head[1:] = fk[1:] != fk[:-1]
+            agent[fk[head]] = fn[head]
     return CollisionResult(nc=nc, step=step, agent=agent)
 
 
-def time_to_collision(rear_xyh: np.ndarray, speed_mps: np.ndarray, ego_center: np.ndarray, ego_hl: float,
-                      ego_hw: float, tracks: AgentTracks, num_steps: int, non_drivable: np.ndarray,
+def _relative_angle(ego: EgoBoxes, kt: np.ndarray, agent_x: np.ndarray, agent_y: np.ndarray) -> np.ndarray:
+    """:func:`pipeline.pdm.geometry.relative_angle_rad` from the rear axle of flat (candidate, step) indices."""
+    v0 = agent_x - ego.x.ravel()[kt]
+    v1 = agent_y - ego.y.ravel()[kt]
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = np.sqrt(v0 * v0 + v1 * v1)
+        dot = ego.cos.ravel()[kt] * (v0 / n) + ego.sin.ravel()[kt] * (v1 / n)
+        return np.arccos(dot)
+
+
+def time_to_collision(ego: EgoBoxes, tracks: AgentTracks, num_steps: int, non_drivable: np.ndarray,
                       multiple_lanes: Callable[[np.ndarray, np.ndarray], np.ndarray],
                       rear_in_intersection: Callable[[np.ndarray, np.ndarray], np.ndarray],
                       narrow: FclNarrowphase) -> tuple[np.ndarray, np.ndarray]:
@@ -262,46 +533,48 @@ def time_to_collision(rear_xyh: np.ndarray, speed_mps: np.ndarray, ego_center: n
     Ego steps ``0 .. num_steps-1`` (v1: 41, v2: 32); each ego box is translated (not rotated) by speed * dt along its
     heading for dt = 0, 0.3, 0.6, 0.9 s and checked against the agents at frame ``t + offset``.
     """
-    kk, ss = speed_mps.shape
-    nn = tracks.num_agents
+    kk, ss = ego.speed.shape
     ttc = np.ones(kk)
     step = np.full(kk, np.inf)
-    allowed = np.ones((kk, nn), bool)
-    ego_r = float(np.hypot(ego_hl, ego_hw))
-    yaw = rear_xyh[..., 2]
-    dir_xy = np.stack([np.cos(yaw) * speed_mps, np.sin(yaw) * speed_mps], -1)  # (K, S, 2) m/s
+    steps = max(0, min(num_steps, ss, tracks.num_frames))
+    if steps == 0 or tracks.live.size == 0 or kk == 0:
+        return ttc, step
+    sc = _Scorer(ego, tracks, narrow)
+    a = tracks.flat
+    dir_x, dir_y = ego.cos * ego.speed, ego.sin * ego.speed  # m/s along the heading
+    moving = ego.speed >= TTC_STOPPED_SPEED_MPS
     ahead_rad, behind_rad = np.deg2rad(AHEAD_DEG), np.deg2rad(BEHIND_DEG)
-    steps = min(num_steps, ss)
+    n_off = len(TTC_OFFSETS)
+
+    def classify(e: _Entries, idx: np.ndarray) -> tuple[np.ndarray, dict]:
+        k, n, t, f = e.k[idx], e.n[idx], e.t[idx], e.f[idx]
+        fn = f * sc.nn + n
+        ang = _relative_angle(ego, k * ss + t, a["cx"][fn], a["cy"][fn])
+        with np.errstate(invalid="ignore"):
+            ahead = ang < ahead_rad
+            behind = ang > behind_rad
+        viol = ahead.copy()
+        rest = np.nonzero(~ahead & ~behind)[0]
+        if rest.size:
+            kr, tr = k[rest], t[rest]
+            area = non_drivable[kr, tr] | multiple_lanes(kr, tr) | rear_in_intersection(kr, tr)
+            viol[rest[area]] = True
+        return viol, {}
+
     # The projection is linear in the offset: the box spanned by offsets 0 and max bounds all of them.
-    far = ego_center[:, :steps] + dir_xy[:, :steps] * (max(TTC_OFFSETS) * 0.1)
-    culler = WindowCuller(np.minimum(ego_center[:, :steps], far), np.maximum(ego_center[:, :steps], far), ego_r,
-                          tracks, steps, max(TTC_OFFSETS))
-    for t in range(steps):
-        moving = speed_mps[:, t] >= TTC_STOPPED_SPEED_MPS
-        for off in TTC_OFFSETS:
-            f = t + off
-            if f >= tracks.num_frames:
-                continue
-            k, n, ck = culler.pairs(t, ego_center, f, moving & (ttc > 0.0), allowed, dir_xy, off * 0.1)
-            if k.size == 0:
-                continue
-            hit = boxes_intersect(ck, yaw[k, t], ego_hl, ego_hw, tracks.center_xy[f, n], tracks.yaw[f, n],
-                                  tracks.half_length[f, n], tracks.half_width[f, n], narrow)
-            k, n = k[hit], n[hit]
-            if k.size == 0:
-                continue
-            ang = relative_angle_rad(rear_xyh[k, t, :2], yaw[k, t], tracks.center_xy[f, n])
-            with np.errstate(invalid="ignore"):
-                ahead = ang < ahead_rad
-                behind = ang > behind_rad
-            viol = ahead.copy()
-            rest = np.nonzero(~ahead & ~behind)[0]
-            if rest.size:
-                tt = np.full(rest.size, t)
-                area = non_drivable[k[rest], t] | multiple_lanes(k[rest], tt) | rear_in_intersection(k[rest], tt)
-                viol[rest[area]] = True
-            allowed[k[~viol], n[~viol]] = False
-            vk = np.unique(k[viol])
-            ttc[vk] = 0.0
-            step[vk] = np.minimum(step[vk], t)
+    far_x = ego.cx[:, :steps] + dir_x[:, :steps] * (max(TTC_OFFSETS) * 0.1)
+    far_y = ego.cy[:, :steps] + dir_y[:, :steps] * (max(TTC_OFFSETS) * 0.1)
+    starts = np.arange(0, steps, WINDOW_STEPS)
+    order = _cluster_order(ego)
+    w, wk, wa = _window_pairs(np.minimum(ego.cx[:, :steps], far_x), np.minimum(ego.cy[:, :steps], far_y),
+                              np.maximum(ego.cx[:, :steps], far_x), np.maximum(ego.cy[:, :steps], far_y), steps,
+                              sc.ego_r, tracks.window_bounds(starts, steps, max(TTC_OFFSETS)), order)
+    bounds = np.searchsorted(w, np.arange(len(starts) + 1))
+    for wi, t0 in enumerate(starts.tolist()):
+        pk, pa = wk[bounds[wi]:bounds[wi + 1]], wa[bounds[wi]:bounds[wi + 1]]
+        keep = ~sc.found[pk, pa] & (sc.stop_key[pk] >= t0 * n_off)
+        ent = sc.entries(pk[keep], pa[keep], t0, min(t0 + WINDOW_STEPS, steps), TTC_OFFSETS, moving, dir_x, dir_y)
+        for k, _, t, f in sc.resolve(ent, classify):
+            np.minimum.at(step, k[f["stop"]], t[f["stop"]].astype(np.float64))
+    ttc[np.isfinite(step)] = 0.0
     return ttc, step

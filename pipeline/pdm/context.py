@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import dataclasses
 from dataclasses import dataclass
-from typing import Literal
+from typing import Callable, Literal
 
 import numpy as np
 
@@ -34,6 +34,7 @@ from pipeline.types import (
 
 Mode = Literal["v1", "v2"]
 MAP_RADIUS_M = 100.0
+GRID_REACH_M = 80.0  # the point-in-polygon grid covers at least +-80 m around the ego (4 s at 20 m/s)
 V1_FRAMES = AGENT_FRAMES  # 0 .. 5.0 s
 V2_FRAMES = 41  # 0 .. 4.0 s
 SIM_TIMES_S = np.round(np.arange(41) * 0.1, 10)
@@ -48,6 +49,19 @@ class ReferenceInfo:
     raw_progress_m: float
     masked_progress_m: float
     labels: dict  # the reference's own factor values (nc, dac, ddc, ttc, c, ...)
+
+
+@dataclass
+class PendingReference:
+    """The scene's EP reference before it is simulated and scored: ``poses`` (R, 41, 3) are its rear-axle poses at
+    0..4 s (the given reference resampled, R = 1, or the 15 PDM-Closed-style proposals). The first
+    :func:`pipeline.pdm.score.score` call simulates and scores them in one batch with its candidates (same values as
+    alone: see there); reading :attr:`SceneContext.reference` first does it alone with ``solve``."""
+
+    source: str  # "given" or "pdm_closed_style"
+    poses: np.ndarray
+    solve: Callable[[SceneContext], ReferenceInfo]
+    info: ReferenceInfo | None = None
 
 
 @dataclass(frozen=True)
@@ -65,7 +79,8 @@ class SceneContext:
         drivable, lanes, route_lanes, intersections: (M,) bool polygon groups.
         centerline: the route centerline (progress, LK).
         world_from_local: (3,) pose x, y, yaw of the local frame in the input scene frame.
-        reference: the EP reference (None only while the context is being built).
+        reference: the EP reference (a property: None only while the context is being built); it is computed
+            on first use, from ``pending_reference``.
         ego_history: optional (H, 11) history states for v2 HC (None: HC = 1, as NAVSIM without history).
     """
 
@@ -84,8 +99,18 @@ class SceneContext:
     intersections: np.ndarray
     centerline: Polyline
     world_from_local: np.ndarray
-    reference: ReferenceInfo | None = None
+    pending_reference: PendingReference | None = None
     ego_history: np.ndarray | None = None
+
+    @property
+    def reference(self) -> ReferenceInfo | None:
+        """The EP reference, simulated and scored (on first use when no :func:`score` call did it yet)."""
+        p = self.pending_reference
+        if p is None:
+            return None
+        if p.info is None:
+            p.info = p.solve(self)
+        return p.info
 
     @property
     def ttc_steps(self) -> int:
@@ -128,6 +153,36 @@ def _tracks_from_scene(scene: PlainScene, origin: np.ndarray, n_frames: int, sou
                        is_agent_type=is_agent, stopped=stopped)
 
 
+def _select_map(scene: PlainScene, origin: np.ndarray, c0: np.ndarray) -> tuple[list[np.ndarray], list[str], list[str]]:
+    """Drivable and lane polygons intersecting the +-100 m square around ``c0`` (input frame), as open rings in the
+    local frame, with their layers and ids. Vectorised over polygons: the bounding-box rejection and the
+    "a vertex lies in the square" acceptance settle almost every polygon; the rest get the full
+    :func:`polygon_intersects_aabb` (the same predicates, so the same selection)."""
+    layer_all = scene.map_poly_layer.astype(str)
+    off = np.asarray(scene.map_poly_offsets, np.int64)
+    xy = np.asarray(scene.map_poly_xy, np.float64)
+    m_all = len(layer_all)
+    if m_all == 0:
+        return [], [], []
+    closed = np.all(xy[off[:-1]] == xy[off[1:] - 1], axis=1)
+    end = off[1:] - closed  # tolerate closed rings
+    x0, y0, x1, y1 = c0[0] - MAP_RADIUS_M, c0[1] - MAP_RADIUS_M, c0[0] + MAP_RADIUS_M, c0[1] + MAP_RADIUS_M
+    st = off[:-1]
+    bx0, by0 = np.minimum.reduceat(xy[:, 0], st), np.minimum.reduceat(xy[:, 1], st)
+    bx1, by1 = np.maximum.reduceat(xy[:, 0], st), np.maximum.reduceat(xy[:, 1], st)
+    apart = (bx1 < x0) | (bx0 > x1) | (by1 < y0) | (by0 > y1)
+    vin = (xy[:, 0] >= x0) & (xy[:, 0] <= x1) & (xy[:, 1] >= y0) & (xy[:, 1] <= y1)
+    any_in = np.logical_or.reduceat(vin, st)
+    use = np.isin(layer_all, DRIVABLE_LAYERS + LANE_LAYERS)  # CROSSWALK: not used by any label
+    keep = use & ~apart & any_in
+    for m in np.nonzero(use & ~apart & ~any_in)[0].tolist():
+        keep[m] = polygon_intersects_aabb(xy[off[m]:end[m]], x0, y0, x1, y1)
+    local = to_local_xy(xy, origin)
+    kept = np.nonzero(keep)[0].tolist()
+    ids = scene.map_poly_id
+    return ([local[off[m]:end[m]] for m in kept], [layer_all[m] for m in kept], [str(ids[m]) for m in kept])
+
+
 def prepare_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v1",
                     ego_history: np.ndarray | None = None, source: str = "<scene>") -> SceneContext:
     """The per-scene context without its EP reference (:func:`pipeline.pdm.score.build_context` adds it).
@@ -149,27 +204,15 @@ def prepare_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = 
 
     # Map selection in the input frame: polygons intersecting the +-100 m square around the t0 ego box centre.
     c0 = origin[:2] + ego.rear_axle_to_center_m * np.array([np.cos(origin[2]), np.sin(origin[2])])
-    rings, layers, ids = [], [], []
     unknown = sorted(set(scene.map_poly_layer.tolist()) - set(MAP_LAYERS))
     if unknown:
         raise ValueError(f"{source}: map_poly_layer has unknown layers {unknown}; expected {MAP_LAYERS}")
-    for m in range(len(scene.map_poly_layer)):
-        layer = str(scene.map_poly_layer[m])
-        if layer not in DRIVABLE_LAYERS + LANE_LAYERS:
-            continue  # CROSSWALK: not used by any label
-        ring = scene.polygon(m)
-        if np.all(ring[0] == ring[-1]):
-            ring = ring[:-1]  # tolerate closed rings
-        if not polygon_intersects_aabb(ring, c0[0] - MAP_RADIUS_M, c0[1] - MAP_RADIUS_M, c0[0] + MAP_RADIUS_M,
-                                       c0[1] + MAP_RADIUS_M):
-            continue
-        rings.append(to_local_xy(ring, origin))
-        layers.append(layer)
-        ids.append(str(scene.map_poly_id[m]))
+    rings, layers, ids = _select_map(scene, origin, c0)
     layers_a = np.array(layers, dtype=str)
     ids_a = np.array(ids, dtype=str)
     polys = PolygonSet.from_rings(rings)
-    grid = PolygonGrid(polys, rings, cell_m=0.5)
+    # The grid also covers the ego's neighbourhood (where simulated boxes go), so that their lookups stay on it.
+    grid = PolygonGrid(polys, cell_m=1.0, bounds=(-GRID_REACH_M, -GRID_REACH_M, GRID_REACH_M, GRID_REACH_M))
     lanes = np.isin(layers_a, LANE_LAYERS)
     route = lanes & np.isin(ids_a, scene.route_lane_ids.astype(str))
     cl = to_local_xy(scene.centerline[:, :2], origin)
@@ -201,4 +244,4 @@ def prepare_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = 
     return ctx
 
 
-__all__ = ["SceneContext", "ReferenceInfo", "prepare_context", "Mode"]
+__all__ = ["SceneContext", "ReferenceInfo", "PendingReference", "prepare_context", "Mode"]

@@ -41,6 +41,66 @@ def rear_axle_to_center(rear_xy: np.ndarray, yaw_rad: np.ndarray, rear_axle_to_c
     return rear_xy + off
 
 
+@dataclass(frozen=True)
+class EgoBoxes:
+    """Simulated ego boxes of K candidates over S steps as (K, S) arrays: rear axle ``x, y, yaw``, the heading's
+    ``cos``/``sin`` (computed once), the box centre ``cx, cy`` and the speed ``hypot(vx, vy)``.
+
+    Every derived value uses the arithmetic of :func:`rear_axle_to_center` and :func:`box_corners`, so it is
+    bit-identical to them; corners are built per corner or per (candidate, step) pair instead of as one
+    (K, S, 4, 2) array.
+    """
+
+    x: np.ndarray
+    y: np.ndarray
+    yaw: np.ndarray
+    cos: np.ndarray
+    sin: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
+    speed: np.ndarray
+    half_length: float
+    half_width: float
+
+    @staticmethod
+    def from_states(states: np.ndarray, length_m: float, width_m: float, rear_axle_to_center_m: float) -> EgoBoxes:
+        """From simulated states (K, S, >= 5): columns x, y, yaw, vx, vy (:class:`pipeline.pdm.simulate.StateCol`)."""
+        x, y, yaw = (np.ascontiguousarray(states[..., i]) for i in range(3))
+        c, s = np.cos(yaw), np.sin(yaw)
+        speed = np.hypot(states[..., 3], states[..., 4])
+        return EgoBoxes(x, y, yaw, c, s, x + rear_axle_to_center_m * c, y + rear_axle_to_center_m * s, speed,
+                        length_m / 2, width_m / 2)
+
+    @property
+    def radius(self) -> float:
+        return float(np.hypot(self.half_length, self.half_width))
+
+    def rows(self, b0: int, b1: int) -> EgoBoxes:
+        """The boxes of candidates ``b0 .. b1-1`` (views)."""
+        s = slice(b0, b1)
+        return EgoBoxes(self.x[s], self.y[s], self.yaw[s], self.cos[s], self.sin[s], self.cx[s], self.cy[s],
+                        self.speed[s], self.half_length, self.half_width)
+
+    def corner(self, which: int, k: np.ndarray | None = None, t: np.ndarray | None = None
+               ) -> tuple[np.ndarray, np.ndarray]:
+        """x, y of one corner (FL, RL, RR or FR) for every box, or for the (candidate, step) pairs ``k``, ``t``."""
+        sel = (slice(None),) if k is None else (k, t)
+        cx, cy, c, s = self.cx[sel], self.cy[sel], self.cos[sel], self.sin[sel]
+        hl, hw = self.half_length, self.half_width
+        hc, hs, wc, ws = hl * c, hl * s, hw * c, hw * s
+        if which == FL:
+            return (cx + hc) - ws, (cy + hs) + wc
+        if which == RL:
+            return (cx - hc) - ws, (cy - hs) + wc
+        if which == RR:
+            return (cx - hc) + ws, (cy - hs) - wc
+        return (cx + hc) + ws, (cy + hs) - wc
+
+    def corners_at(self, k: np.ndarray, t: np.ndarray) -> np.ndarray:
+        """(P, 4, 2) corners FL, RL, RR, FR of the boxes of (candidate, step) pairs."""
+        return np.stack([np.stack(self.corner(i, k, t), -1) for i in (FL, RL, RR, FR)], axis=1)
+
+
 def relative_angle_rad(ego_xy: np.ndarray, ego_yaw: np.ndarray, agent_xy: np.ndarray) -> np.ndarray:
     """Angle between the ego heading and the direction ego -> agent, as nuPlan's ``get_agent_relative_angle``.
 
@@ -74,126 +134,196 @@ def segment_intersects_box(p0: np.ndarray, p1: np.ndarray, box_xy: np.ndarray) -
 # ------------------------------------------------------------------------------------------------ point in polygon
 
 
+def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For ``counts`` (n,) >= 0: the owner index and the index within its block of every expanded element."""
+    total = int(counts.sum())
+    owner = np.repeat(np.arange(len(counts)), counts)
+    start = np.cumsum(counts) - counts
+    return owner, np.arange(total) - start[owner]
+
+
 @dataclass(frozen=True)
 class PolygonSet:
-    """Polygons as padded edge arrays for pair-wise exact tests.
+    """Polygons as flat edge arrays with an exact per-polygon y-slab index, for pair-wise strict-interior tests.
+
+    The crossing test of a point at height ``y`` can only be changed by an edge whose closed y-range contains ``y``
+    (every other edge has neither a half-open straddle nor a boundary hit). The vertex heights of each polygon split
+    the line into elementary intervals -- each vertex height alone, and the open gaps between consecutive ones -- and
+    every interval lists exactly the edges whose closed y-range contains it. A pair test then evaluates the same
+    orientation formula as a full scan, but only over those few edges: identical answers, and a 300-vertex road
+    polygon costs a point no more than a 4-vertex lane.
 
     Attributes:
-        ax, ay, bx, by: (M, E) edge endpoints; padding repeats the last real vertex (a degenerate edge that can only
-            report "on boundary" for a point equal to that real vertex, which is correct).
+        ax, ay, bx, by: (E,) edge endpoints of all polygons, ring order, polygon after polygon (edge i of a ring runs
+            from vertex i to vertex i+1, the last one closes the ring).
+        edge_start: (M + 1,) offsets of each polygon's edges.
         bbox: (M, 4) ``xmin, ymin, xmax, ymax``.
-        n_edges: (M,) real edge count of each polygon (pair tests only look at that many columns, bucketed by powers
-            of two, so a 300-vertex road polygon does not make every 4-vertex lane test 300 edges).
+        n_edges: (M,) edge count of each polygon.
+        ys: (G,) sorted distinct vertex heights of all polygons; ``yrank_key`` (sorted) = polygon * (G + 1) + rank of
+            each distinct vertex height of that polygon, ``yrank_start`` (M + 1,) its per-polygon offsets.
+        elem_start: (M + 1,) offsets of the polygons' elementary intervals (2 n - 1 for n distinct heights);
+            ``elem_ptr`` (I + 1,) / ``elem_edges`` the CSR lists of edges per elementary interval.
     """
 
     ax: np.ndarray
     ay: np.ndarray
     bx: np.ndarray
     by: np.ndarray
+    edge_start: np.ndarray
     bbox: np.ndarray
     n_edges: np.ndarray
+    ys: np.ndarray
+    yrank_key: np.ndarray
+    yrank_start: np.ndarray
+    elem_start: np.ndarray
+    elem_ptr: np.ndarray
+    elem_edges: np.ndarray
 
     @staticmethod
     def from_rings(rings: list[np.ndarray]) -> PolygonSet:
         m = len(rings)
-        e = max([len(r) for r in rings], default=1)
-        ax = np.zeros((m, e))
-        ay = np.zeros((m, e))
-        bx = np.zeros((m, e))
-        by = np.zeros((m, e))
-        bbox = np.zeros((m, 4))
-        for i, r in enumerate(rings):
-            n = len(r)
-            nxt = np.roll(r, -1, axis=0)
-            ax[i, :n], ay[i, :n] = r[:, 0], r[:, 1]
-            bx[i, :n], by[i, :n] = nxt[:, 0], nxt[:, 1]
-            ax[i, n:] = bx[i, n:] = r[-1, 0]
-            ay[i, n:] = by[i, n:] = r[-1, 1]
-            bbox[i] = [r[:, 0].min(), r[:, 1].min(), r[:, 0].max(), r[:, 1].max()]
-        return PolygonSet(ax, ay, bx, by, bbox, np.array([len(r) for r in rings], np.int64))
+        n_edges = np.array([len(r) for r in rings], np.int64)
+        edge_start = np.concatenate([[0], np.cumsum(n_edges)]).astype(np.int64)
+        if m:
+            a = np.concatenate([np.asarray(r, np.float64).reshape(-1, 2) for r in rings])
+            nxt = np.arange(len(a)) + 1
+            nxt[edge_start[1:] - 1] = edge_start[:-1]  # each ring's last edge closes it
+            b = a[nxt]
+            pid = np.repeat(np.arange(m), n_edges)
+            st = edge_start[:-1]
+            bbox = np.stack([np.minimum.reduceat(a[:, 0], st), np.minimum.reduceat(a[:, 1], st),
+                             np.maximum.reduceat(a[:, 0], st), np.maximum.reduceat(a[:, 1], st)], axis=1)
+        else:
+            a = b = np.zeros((0, 2))
+            pid = np.zeros(0, np.int64)
+            bbox = np.zeros((0, 4))
+        ys = np.unique(a[:, 1])
+        g = len(ys)
+        rank_a = np.searchsorted(ys, a[:, 1])
+        rank_b = np.searchsorted(ys, b[:, 1])
+        key = np.unique(pid * (g + 1) + rank_a)  # distinct vertex heights per polygon, sorted
+        yrank_start = np.searchsorted(key, np.arange(m + 1) * (g + 1)).astype(np.int64)
+        n_h = np.diff(yrank_start)
+        elem_start = np.concatenate([[0], np.cumsum(np.maximum(2 * n_h - 1, 0))]).astype(np.int64)
+        lo = np.searchsorted(key, pid * (g + 1) + np.minimum(rank_a, rank_b)) - yrank_start[pid]
+        hi = np.searchsorted(key, pid * (g + 1) + np.maximum(rank_a, rank_b)) - yrank_start[pid]
+        cnt = 2 * (hi - lo) + 1  # elementary intervals 2 lo .. 2 hi
+        e, j = _expand(cnt)
+        elem = elem_start[pid[e]] + 2 * lo[e] + j
+        order = np.argsort(elem, kind="stable")
+        elem_ptr = np.concatenate([[0], np.cumsum(np.bincount(elem, minlength=int(elem_start[-1])))]).astype(np.int64)
+        return PolygonSet(a[:, 0].copy(), a[:, 1].copy(), b[:, 0].copy(), b[:, 1].copy(), edge_start, bbox, n_edges,
+                          ys, key, yrank_start, elem_start, elem_ptr, e[order])
 
     @property
     def num(self) -> int:
-        return int(self.ax.shape[0])
+        return int(self.n_edges.shape[0])
 
-    def contains_pairs(self, px: np.ndarray, py: np.ndarray, poly: np.ndarray, chunk: int = 1 << 16) -> np.ndarray:
-        """Strict-interior test of point ``(px[i], py[i])`` against polygon ``poly[i]`` for 1-D pair arrays."""
+    def _edges_of_pairs(self, py: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Expanded (pair index, edge index) of the edges whose closed y-range contains ``py[i]``, per pair i."""
+        g = len(self.ys)
+        if g == 0 or py.shape[0] == 0:
+            e = np.zeros(0, np.int64)
+            return e, e
+        r_all = np.searchsorted(self.ys, py)
+        exact_y = self.ys[np.minimum(r_all, g - 1)] == py
+        q = poly * (g + 1) + r_all
+        pos = np.searchsorted(self.yrank_key, q)
+        r = pos - self.yrank_start[poly]  # distinct heights of the polygon below py
+        n_h = self.yrank_start[poly + 1] - self.yrank_start[poly]
+        eq = exact_y & (r < n_h) & (self.yrank_key[np.minimum(pos, len(self.yrank_key) - 1)] == q)
+        inside = eq | ((r > 0) & (r < n_h))
+        elem = self.elem_start[poly] + np.where(eq, 2 * r, 2 * r - 1)
+        elem = np.where(inside, elem, 0)
+        cnt = np.where(inside, self.elem_ptr[elem + 1] - self.elem_ptr[elem], 0)
+        pair, j = _expand(cnt)
+        return pair, self.elem_edges[self.elem_ptr[elem[pair]] + j]
+
+    def contains_pairs(self, px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
+        """Strict-interior test of point ``(px[i], py[i])`` against polygon ``poly[i]`` for 1-D pair arrays.
+
+        Non-zero winding number from the orientation ``cross(b - a, p - a)`` of each edge; a zero orientation with the
+        point inside the edge's bounding box means "on the boundary" and gives False (shapely ``contains``, exact).
+        """
+        px, py, poly = np.asarray(px, np.float64), np.asarray(py, np.float64), np.asarray(poly, np.int64)
         out = np.zeros(px.shape[0], bool)
-        if px.shape[0] == 0:
+        pair, e = self._edges_of_pairs(py, poly)
+        if pair.size == 0:
             return out
-        width = np.maximum(self.n_edges[poly], 1)
-        bucket = np.ceil(np.log2(width)).astype(np.int64)
-        for b in np.unique(bucket):
-            sel = np.nonzero(bucket == b)[0]
-            e = min(1 << int(b), self.ax.shape[1])
-            for lo in range(0, sel.shape[0], max(1, chunk // e)):
-                idx = sel[lo:lo + max(1, chunk // e)]
-                out[idx] = self._contains(px[idx], py[idx], poly[idx], e)
-        return out
-
-    def _contains(self, px: np.ndarray, py: np.ndarray, poly: np.ndarray, e: int) -> np.ndarray:
-        x, y = px[:, None], py[:, None]
-        ax, ay, bx, by = self.ax[poly, :e], self.ay[poly, :e], self.bx[poly, :e], self.by[poly, :e]
+        x, y = px[pair], py[pair]
+        ax, ay, bx, by = self.ax[e], self.ay[e], self.bx[e], self.by[e]
         s = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
         up = (ay <= y) & (by > y)
         down = (ay > y) & (by <= y)
-        wn = (up & (s > 0)).sum(1) - (down & (s < 0)).sum(1)
+        w = (up & (s > 0)).astype(np.int32) - (down & (s < 0))
         on = ((s == 0) & (x >= np.minimum(ax, bx)) & (x <= np.maximum(ax, bx)) & (y >= np.minimum(ay, by))
-              & (y <= np.maximum(ay, by))).any(1)
-        return (wn != 0) & ~on
+              & (y <= np.maximum(ay, by)))
+        wn = np.bincount(pair, weights=w, minlength=px.shape[0])
+        hit_on = np.bincount(pair, weights=on, minlength=px.shape[0]) > 0
+        return (wn != 0) & ~hit_on
+
+
+_UNKNOWN, _IN, _OUT, _MIXED = 0, 1, 2, 3
+_BBOX_PAD_M = 1e-6
 
 
 class PolygonGrid:
     """Uniform grid over a polygon set for fast exact strict-interior queries of many points.
 
-    Every cell is classified per polygon once per scene: FULL (the closed cell lies in the polygon's open interior),
-    EMPTY, or PARTIAL (some edge may touch the cell; marked conservatively). A query point in a FULL/EMPTY cell gets the
-    answer from the table; only points in PARTIAL cells run the exact edge test, against just those polygons. The
-    answers are therefore identical to testing every polygon exactly.
+    A (cell, polygon) pair is PARTIAL when some edge of the polygon may touch the closed cell (exact segment-vs-square
+    test widened by 1e-9 m; computed for every edge when the grid is built). Otherwise the whole cell lies on one side
+    of the polygon's boundary, which its centre decides. Cells are classified lazily, per polygon subset, the first
+    time a query point lands in them: IN (inside a subset polygon that does not touch it), OUT (no subset polygon
+    touches or contains it) or MIXED; only points in MIXED cells run the exact edge test (:class:`PolygonSet`),
+    against just the subset polygons touching their cell. The answers are therefore identical to testing every
+    polygon exactly, whatever the cell size and the order of the queries.
     """
 
-    def __init__(self, polys: PolygonSet, rings: list[np.ndarray], cell_m: float = 1.0):
+    _COARSE = 8  # fine cells per side of the bounding-box index cells
+
+    def __init__(self, polys: PolygonSet, rings: list[np.ndarray] | None = None, cell_m: float = 1.0,
+                 bounds: tuple[float, float, float, float] | None = None):
+        """``bounds``: optional (xmin, ymin, xmax, ymax) the grid should cover besides the polygons (where queries
+        are expected: points off the grid are answered exactly too, only more slowly). ``rings`` is unused (kept
+        for callers of the earlier signature)."""
         self.polys = polys
-        self.cell_m = float(cell_m)
+        self.cell_m = h = float(cell_m)
         m = polys.num
         if m == 0:
             self.x0 = self.y0 = 0.0
             self.nx = self.ny = 1
         else:
-            self.x0 = float(polys.bbox[:, 0].min()) - cell_m
-            self.y0 = float(polys.bbox[:, 1].min()) - cell_m
-            self.nx = int(np.ceil((polys.bbox[:, 2].max() + cell_m - self.x0) / cell_m)) + 1
-            self.ny = int(np.ceil((polys.bbox[:, 3].max() + cell_m - self.y0) / cell_m)) + 1
-        ncell = self.nx * self.ny
-        # PARTIAL: (polygon, cell) keys touched by an edge, for all polygons at once; FULL: interior cell centres
-        # minus PARTIAL cells.
-        part_key = self._partial_keys(rings, ncell)
-        full_key = np.concatenate([i * ncell + self._interior_cells(i, ring) for i, ring in enumerate(rings)]) \
-            if rings else np.zeros(0, np.int64)
-        full_key = full_key[~np.isin(full_key, part_key)]
-        # CSR tables cell -> polygon ids
-        self.full_ptr, self.full_ids = self._csr(full_key, ncell)
-        self.part_ptr, self.part_ids = self._csr(part_key, ncell)
-
-    @staticmethod
-    def _csr(key: np.ndarray, ncell: int) -> tuple[np.ndarray, np.ndarray]:
-        """(polygon * ncell + cell) keys -> CSR (ptr (ncell + 1,), polygon ids sorted by cell then polygon)."""
-        pid, cell = np.divmod(key.astype(np.int64), ncell)
-        order = np.lexsort((pid, cell))
-        cell, pid = cell[order], pid[order]
-        ptr = np.zeros(ncell + 1, np.int64)
-        np.add.at(ptr, cell + 1, 1)
-        return np.cumsum(ptr), pid
-
-    def _partial_keys(self, rings: list[np.ndarray], ncell: int) -> np.ndarray:
-        """Unique (polygon * ncell + cell) keys of the cells whose closed square any edge of the polygon touches."""
-        if not rings:
-            return np.zeros(0, np.int64)
-        a = np.concatenate([np.asarray(r, np.float64) for r in rings])
-        b = np.concatenate([np.roll(np.asarray(r, np.float64), -1, axis=0) for r in rings])
-        pid = np.repeat(np.arange(len(rings)), [len(r) for r in rings])
-        e, cells = self._touched_cells(a, b)
-        return np.unique(pid[e] * ncell + cells)
+            bb = polys.bbox
+            lo = np.minimum(bb[:, :2].min(0), bounds[:2]) if bounds is not None else bb[:, :2].min(0)
+            hi = np.maximum(bb[:, 2:].max(0), bounds[2:]) if bounds is not None else bb[:, 2:].max(0)
+            self.x0 = float(lo[0]) - h
+            self.y0 = float(lo[1]) - h
+            self.nx = int(np.ceil((hi[0] + h - self.x0) / h)) + 1
+            self.ny = int(np.ceil((hi[1] + h - self.y0) / h)) + 1
+        self.ncell = self.nx * self.ny
+        # PARTIAL (cell * M + polygon) keys, sorted (grouped by cell).
+        e, cells = self._touched_cells(np.stack([polys.ax, polys.ay], -1), np.stack([polys.bx, polys.by], -1))
+        pid = np.repeat(np.arange(m), polys.n_edges)
+        self.part_key = np.unique(cells * max(m, 1) + pid[e])
+        # Bounding-box index: (coarse cell * M + polygon) keys of the coarse cells each polygon's bbox overlaps.
+        c = self._COARSE
+        self.cnx, self.cny = -(-self.nx // c), -(-self.ny // c)
+        # The orientation formula can misjudge points within rounding distance (~1e-13 m) of an edge, even just
+        # outside the bounding box, so candidate boxes are padded to keep every pair the formula could call inside.
+        self.bbox = polys.bbox + np.array([-1.0, -1.0, 1.0, 1.0]) * _BBOX_PAD_M
+        if m:
+            lo = np.floor((self.bbox[:, :2] - [self.x0, self.y0]) / (h * c)).astype(np.int64)
+            hi = np.floor((self.bbox[:, 2:] - [self.x0, self.y0]) / (h * c)).astype(np.int64)
+            lo = np.clip(lo, 0, [self.cnx - 1, self.cny - 1])
+            hi = np.clip(hi, 0, [self.cnx - 1, self.cny - 1])
+            wx, wy = hi[:, 0] - lo[:, 0] + 1, hi[:, 1] - lo[:, 1] + 1
+            p, j = _expand(wx * wy)
+            ccell = (lo[p, 1] + j // wx[p]) * self.cnx + lo[p, 0] + j % wx[p]
+            self.bbox_key = np.sort(ccell * m + p)
+        else:
+            self.bbox_key = np.zeros(0, np.int64)
+        self._status: dict[bytes, np.ndarray] = {}
+        self._mixed: dict[bytes, list[np.ndarray]] = {}
 
     def _touched_cells(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(edge index, cell) pairs whose closed square the segment a-b touches (exact segment-vs-square SAT,
@@ -203,18 +333,17 @@ class PolygonGrid:
         remaining separating axis (the edge normal) is tested for every pair in one vectorised pass.
         """
         h, eps = self.cell_m, 1e-9
+        if len(a) == 0:
+            return np.zeros(0, np.int64), np.zeros(0, np.int64)
         lo = np.floor((np.minimum(a, b) - [self.x0, self.y0] - eps) / h).astype(np.int64)
         hi = np.floor((np.maximum(a, b) - [self.x0, self.y0] + eps) / h).astype(np.int64)
         lo = np.maximum(lo, 0)
         hi = np.minimum(hi, [self.nx - 1, self.ny - 1])
         wx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
         wy = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
-        cnt = wx * wy
-        total = int(cnt.sum())
-        if total == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        e = np.repeat(np.arange(len(a)), cnt)
-        j = np.arange(total) - np.repeat(np.cumsum(cnt) - cnt, cnt)  # index within the edge's cell block
+        e, j = _expand(wx * wy)
+        if e.size == 0:
+            return e, e
         ix = lo[e, 0] + j % wx[e]
         iy = lo[e, 1] + j // wx[e]
         d = b - a
@@ -232,103 +361,130 @@ class PolygonGrid:
         touch = (pmin <= tol) & (pmax >= -tol)
         return e[touch], iy[touch] * self.nx + ix[touch]
 
-    def _interior_cells(self, i: int, ring: np.ndarray) -> np.ndarray:
-        """Cells (within the polygon's bbox) whose centre has a non-zero winding number for polygon ``i``.
+    def cell_of(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
+        """Flat cell index of 1-D points; ``ncell`` (a sentinel) for points off the grid (outside every polygon)."""
+        inv = 1.0 / self.cell_m
+        fx = (px - self.x0) * inv
+        fy = (py - self.y0) * inv
+        if fx.size and fx.min() >= 0 and fx.max() < self.nx and fy.min() >= 0 and fy.max() < self.ny:
+            return (fy.astype(np.int64) * self.nx + fx.astype(np.int64))  # every point on the grid (NaN fails)
+        ok = (fx >= 0) & (fx < self.nx) & (fy >= 0) & (fy < self.ny)
+        cell = fy.astype(np.int64) * self.nx + fx.astype(np.int64)
+        return np.where(ok, cell, self.ncell)
 
-        Scanline over cell-centre rows: each edge crossing a row adds its direction (+1 up, -1 down) to every cell
-        centre left of the crossing (a difference array summed along the row), which is the winding number of a ray
-        cast towards +x. O(rows × edges + rows × columns) per polygon, using only the polygon's own edges.
-        Centres that lie exactly on an edge are in PARTIAL cells, which override this table.
-        """
-        xmin, ymin, xmax, ymax = self.polys.bbox[i]
-        h = self.cell_m
-        ix0 = max(int(np.floor((xmin - self.x0) / h)), 0)
-        ix1 = min(int(np.floor((xmax - self.x0) / h)) + 1, self.nx)
-        iy0 = max(int(np.floor((ymin - self.y0) / h)), 0)
-        iy1 = min(int(np.floor((ymax - self.y0) / h)) + 1, self.ny)
-        rows, cols = iy1 - iy0, ix1 - ix0
-        if rows <= 0 or cols <= 0 or len(ring) < 3:
-            return np.zeros(0, np.int64)
-        cy = self.y0 + (np.arange(iy0, iy1) + 0.5) * h
-        a = np.asarray(ring, np.float64)
-        b = np.roll(a, -1, axis=0)
-        ay, by = a[:, 1][None], b[:, 1][None]
-        y = cy[:, None]
-        up = (ay <= y) & (by > y)
-        down = (ay > y) & (by <= y)
-        r_idx, e_idx = np.nonzero(up | down)
-        if r_idx.size == 0:
-            return np.zeros(0, np.int64)
-        t = (cy[r_idx] - a[e_idx, 1]) / (b[e_idx, 1] - a[e_idx, 1])
-        x_cross = a[e_idx, 0] + t * (b[e_idx, 0] - a[e_idx, 0])
-        direction = np.where(up[r_idx, e_idx], 1, -1)
-        # cell-centre columns c with x0 + (ix0 + c + 0.5) h < x_cross
-        k = np.clip(np.ceil((x_cross - self.x0) / h - 0.5 - ix0), 0, cols).astype(np.int64)
-        diff = np.zeros((rows, cols + 1), np.int64)
-        np.add.at(diff, (r_idx, np.zeros_like(r_idx)), direction)
-        np.add.at(diff, (r_idx, k), -direction)
-        inside = np.cumsum(diff, axis=1)[:, :cols] != 0
-        iy, ix = np.nonzero(inside)
-        return (iy + iy0) * self.nx + (ix + ix0)
+    def _partial_pairs(self, cells: np.ndarray, subset: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(index into ``cells``, polygon) of the PARTIAL pairs of the given cells, restricted to ``subset``."""
+        m = max(self.polys.num, 1)
+        lo = np.searchsorted(self.part_key, cells * m)
+        hi = np.searchsorted(self.part_key, (cells + 1) * m)
+        i, j = _expand(hi - lo)
+        poly = self.part_key[lo[i] + j] % m
+        if subset is not None:
+            keep = subset[poly]
+            i, poly = i[keep], poly[keep]
+        return i, poly
 
-    def cell_of(self, px: np.ndarray, py: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Flat cell index of points and whether the point is on the grid at all."""
-        ix = np.floor((px - self.x0) / self.cell_m)
-        iy = np.floor((py - self.y0) / self.cell_m)
-        ok = (ix >= 0) & (ix < self.nx) & (iy >= 0) & (iy < self.ny)
-        cell = (np.where(ok, iy, 0) * self.nx + np.where(ok, ix, 0)).astype(np.int64)
-        return cell, ok
+    def _bbox_pairs(self, px: np.ndarray, py: np.ndarray, subset: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """(point index, polygon) of every subset polygon whose bounding box holds the point (closed)."""
+        m = max(self.polys.num, 1)
+        c = self._COARSE * self.cell_m
+        cx = np.floor((px - self.x0) / c)
+        cy = np.floor((py - self.y0) / c)
+        ok = (cx >= 0) & (cx < self.cnx) & (cy >= 0) & (cy < self.cny)
+        cc = np.where(ok, cy * self.cnx + cx, 0).astype(np.int64)
+        lo = np.searchsorted(self.bbox_key, cc * m)
+        hi = np.where(ok, np.searchsorted(self.bbox_key, (cc + 1) * m), lo)
+        i, j = _expand(hi - lo)
+        poly = self.bbox_key[lo[i] + j] % m
+        bb = self.bbox[poly]
+        keep = (px[i] >= bb[:, 0]) & (px[i] <= bb[:, 2]) & (py[i] >= bb[:, 1]) & (py[i] <= bb[:, 3])
+        if subset is not None:
+            keep &= subset[poly]
+        return i[keep], poly[keep]
+
+    def _classify(self, cells: np.ndarray, subset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """IN / OUT / MIXED of distinct on-grid cells for a polygon subset, and the subset's PARTIAL pairs of those
+        cells (index into ``cells``, polygon; grouped by cell)."""
+        m = max(self.polys.num, 1)
+        pi, ppoly = self._partial_pairs(cells, subset)
+        mixed = np.zeros(cells.shape[0], bool)
+        mixed[pi] = True
+        iy, ix = np.divmod(cells, self.nx)
+        cx = self.x0 + (ix + 0.5) * self.cell_m
+        cy = self.y0 + (iy + 0.5) * self.cell_m
+        i, poly = self._bbox_pairs(cx, cy, subset)
+        if i.size:
+            key = cells[i] * m + poly
+            pos = np.minimum(np.searchsorted(self.part_key, key), max(len(self.part_key) - 1, 0))
+            untouched = self.part_key[pos] != key if len(self.part_key) else np.ones(i.size, bool)
+            i, poly = i[untouched], poly[untouched]
+        full = np.zeros(cells.shape[0], bool)
+        if i.size:
+            full[i[self.polys.contains_pairs(cx[i], cy[i], poly)]] = True
+        return np.where(full, _IN, np.where(mixed, _MIXED, _OUT)).astype(np.int8), pi, ppoly
+
+    def _status_of(self, cell: np.ndarray, subset: np.ndarray) -> np.ndarray:
+        """Status of the points' cells (classifying new ones); MIXED cells also get their list of the subset's
+        polygons touching them (CSR in ``self._mixed``), so that their points need no key search."""
+        key = subset.tobytes()
+        status = self._status.get(key)
+        if status is None:
+            status = np.zeros(self.ncell + 1, np.int8)
+            status[self.ncell] = _OUT
+            self._status[key] = status
+            self._mixed[key] = [np.zeros(self.ncell + 1, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)]
+        st = status[cell]
+        unknown = st == _UNKNOWN
+        if unknown.any():
+            seen = np.zeros(self.ncell + 1, bool)
+            seen[cell[unknown]] = True
+            new = np.flatnonzero(seen)
+            cls, pi, ppoly = self._classify(new, subset)
+            status[new] = cls
+            st[unknown] = status[cell[unknown]]
+            mix = self._mixed[key]
+            is_mixed = cls == _MIXED
+            keep = is_mixed[pi]
+            cnt = np.bincount(pi[keep], minlength=new.size)[is_mixed]
+            slot, ptr, polys = mix
+            slot[new[is_mixed]] = ptr.size + np.arange(cnt.size)  # 1-based slot of each new MIXED cell
+            mix[1] = np.concatenate([ptr, ptr[-1] + np.cumsum(cnt)])
+            mix[2] = np.concatenate([polys, ppoly[keep]])
+        return st
+
+    def _mixed_pairs(self, cells: np.ndarray, subset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(index into ``cells``, polygon) of the subset polygons touching each (MIXED, classified) cell."""
+        slot, ptr, polys = self._mixed[subset.tobytes()]
+        s = slot[cells]
+        i, j = _expand(ptr[s] - ptr[s - 1])
+        return i, polys[ptr[s - 1][i] + j]
 
     def memberships(self, px: np.ndarray, py: np.ndarray, subset: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
-        """All (point index, polygon id) pairs with the point strictly inside the polygon.
+        """All (point index, polygon id) pairs with the point strictly inside the polygon (order unspecified).
 
         ``px``, ``py`` 1-D. ``subset``: optional bool (M,) restricting the polygons considered.
         """
-        cell, ok = self.cell_of(px, py)
-        pts = np.nonzero(ok)[0]
-        cell = cell[pts]
-        out_pt, out_poly = [], []
-        for ptr, ids, exact in ((self.full_ptr, self.full_ids, False), (self.part_ptr, self.part_ids, True)):
-            cnt = ptr[cell + 1] - ptr[cell]
-            if cnt.sum() == 0:
-                continue
-            pt = np.repeat(pts, cnt)
-            start = np.repeat(ptr[cell], cnt)
-            within = np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            poly = ids[start + within]
-            if subset is not None:
-                keep = subset[poly]
-                pt, poly = pt[keep], poly[keep]
-            if exact and pt.size:
-                inside = self.polys.contains_pairs(px[pt], py[pt], poly)
-                pt, poly = pt[inside], poly[inside]
-            out_pt.append(pt)
-            out_poly.append(poly)
-        if not out_pt:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        return np.concatenate(out_pt), np.concatenate(out_poly)
+        px, py = np.asarray(px, np.float64).ravel(), np.asarray(py, np.float64).ravel()
+        i, poly = self._bbox_pairs(px, py, subset)
+        inside = self.polys.contains_pairs(px[i], py[i], poly)
+        return i[inside], poly[inside]
 
     def in_any(self, px: np.ndarray, py: np.ndarray, subset: np.ndarray) -> np.ndarray:
         """Whether each point lies strictly inside at least one polygon of ``subset`` (bool (M,)); any shape."""
         shape = np.shape(px)
         fx, fy = np.ravel(px), np.ravel(py)
-        out = np.zeros(fx.shape[0], bool)
+        subset = np.asarray(subset, bool)
         if not subset.any():
-            return out.reshape(shape)
-        cell, ok = self.cell_of(fx, fy)
-        # FULL hits first: a cell fully inside any subset polygon settles the point without an edge test.
-        full_hit = np.zeros(self.nx * self.ny, bool)
-        part_any = np.zeros(self.nx * self.ny, bool)
-        fc = np.repeat(np.arange(self.nx * self.ny), np.diff(self.full_ptr))
-        full_hit[fc[subset[self.full_ids]]] = True
-        pc = np.repeat(np.arange(self.nx * self.ny), np.diff(self.part_ptr))
-        part_any[pc[subset[self.part_ids]]] = True
-        out = ok & full_hit[cell]
-        todo = np.nonzero(ok & ~out & part_any[cell])[0]
+            return np.zeros(shape, bool)
+        cell = self.cell_of(fx, fy)
+        st = self._status_of(cell, subset)
+        out = st == _IN
+        todo = np.flatnonzero(st == _MIXED)
         if todo.size:
-            pt, _ = self.memberships(fx[todo], fy[todo], subset)
-            out[todo[np.unique(pt)]] = True
+            i, poly = self._mixed_pairs(cell[todo], subset)
+            inside = self.polys.contains_pairs(fx[todo[i]], fy[todo[i]], poly)
+            out[todo[i[inside]]] = True
         return out.reshape(shape)
 
 

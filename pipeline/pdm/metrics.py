@@ -68,6 +68,20 @@ def _savgol(y: np.ndarray, window: int, order: int, deriv: int = 0, delta: float
     return y @ savgol_operator(y.shape[-1], window, order, deriv, float(delta)).T
 
 
+def _column_view(y: np.ndarray) -> np.ndarray:
+    """``y`` laid out as a column of an interleaved state array (non-unit last stride).
+
+    Matrix products pick their kernel from the operand layout, and kernels round differently: numpy's own loop for
+    strided operands, BLAS for contiguous ones. Comfort has always filtered columns of the (K, S, 11) state array
+    (strided), so a contiguous column is given that layout again before it is filtered.
+    """
+    if y.ndim != 2 or y.strides[-1] != y.itemsize:
+        return y
+    buf = np.empty(y.shape + (2,), y.dtype)
+    buf[..., 0] = y
+    return buf[..., 0]
+
+
 def _phase_unwrap(h: np.ndarray) -> np.ndarray:
     adj = np.zeros_like(h)
     adj[..., 1:] = np.cumsum(np.round(np.diff(h, axis=-1) / (2 * np.pi)), axis=-1)
@@ -85,11 +99,12 @@ def comfort(states: np.ndarray, dt: float = 0.1) -> np.ndarray:
     t = np.arange(n, dtype=np.float64) * dt
     delta = float(np.diff(t).mean())
     ax, ay = states[..., StateCol.AX], states[..., StateCol.AY]
-    lon_acc = np.round(_savgol(ax, n, 2), 8)
-    lat_acc = np.round(_savgol(ay, n, 2), 8)
+    ax_c, ay_c = _column_view(ax), _column_view(ay)
+    lon_acc = np.round(_savgol(ax_c, n, 2), 8)
+    lat_acc = np.round(_savgol(ay_c, n, 2), 8)
     mag = np.round(_savgol(np.hypot(ax, ay), 8, 2), 8)
     jerk = np.round(_savgol(mag, n, 2, 1, delta), 8)
-    lon_smooth = np.round(_savgol(ax, 8, 2), 8)
+    lon_smooth = np.round(_savgol(ax_c, 8, 2), 8)
     lon_jerk = np.round(_savgol(lon_smooth, n, 2, 1, delta), 8)
     head = _phase_unwrap(states[..., StateCol.YAW])
     yaw_acc = np.round(_savgol(head, 5, 3, 2, delta), 8)
@@ -132,10 +147,13 @@ def history_comfort(hist_states: np.ndarray, states: np.ndarray, dt: float = 0.1
     return ok
 
 
-def driving_direction(center_xy: np.ndarray, oncoming: np.ndarray, horizon: int = DDC_HORIZON_STEPS) -> np.ndarray:
-    """DDC {0, 0.5, 1} from box centres (K, S, 2) and the ONCOMING flag (K, S) (zero it in intersections for v2)."""
+def driving_direction(cx: np.ndarray, cy: np.ndarray, oncoming: np.ndarray, horizon: int = DDC_HORIZON_STEPS
+                      ) -> np.ndarray:
+    """DDC {0, 0.5, 1} from box centres ``cx``, ``cy`` (K, S) and the ONCOMING flag (K, S) (zero it in
+    intersections for v2)."""
     d = np.zeros(oncoming.shape)
-    d[:, 1:] = np.linalg.norm(center_xy[:, 1:] - center_xy[:, :-1], axis=-1)
+    dx, dy = cx[:, 1:] - cx[:, :-1], cy[:, 1:] - cy[:, :-1]
+    d[:, 1:] = np.sqrt(dx * dx + dy * dy)  # the Euclidean norm, as np.linalg.norm computes it
     d[~oncoming] = 0.0
     c = np.concatenate([np.zeros((d.shape[0], 1)), np.cumsum(d, axis=1)], axis=1)
     s = d.shape[1]
@@ -155,7 +173,7 @@ class Polyline:
     pruning, so ties resolve to the first segment exactly as a full scan would.
     """
 
-    def __init__(self, xy: np.ndarray, chunk: int = 16):
+    def __init__(self, xy: np.ndarray, chunk: int = 8):
         keep = np.ones(len(xy), bool)
         keep[1:] = np.any(np.diff(xy, axis=0) != 0, axis=1)  # zero-length segments never win a projection
         self.xy = np.asarray(xy, np.float64)[keep]
@@ -165,6 +183,8 @@ class Polyline:
         self.seg = self.xy[1:] - self.xy[:-1]
         self.seg_len2 = (self.seg**2).sum(-1)
         self.seg_len = np.sqrt(self.seg_len2)
+        self._ax, self._ay = self.a[:, 0].copy(), self.a[:, 1].copy()
+        self._sx, self._sy = self.seg[:, 0].copy(), self.seg[:, 1].copy()
         self.s0 = np.concatenate([[0.0], np.cumsum(self.seg_len)])[:-1]
         m = len(self.a)
         self.chunk = chunk
@@ -181,29 +201,45 @@ class Polyline:
         self._c_radius = np.array(rad)
 
     def _pair_d2(self, q: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        rel = q - self.a[j]
-        f = np.clip((rel * self.seg[j]).sum(-1) / self.seg_len2[j], 0.0, 1.0)
-        foot = self.a[j] + f[:, None] * self.seg[j]
-        return ((q - foot) ** 2).sum(-1), f
+        """Squared distance from points ``q`` (P, 2) to segments ``j`` (P,), and the foot's fraction along them."""
+        return self._pair_d2_xy(q[:, 0], q[:, 1], j)
+
+    def _pair_d2_xy(self, qx: np.ndarray, qy: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        ax, ay, sx, sy = self._ax[j], self._ay[j], self._sx[j], self._sy[j]
+        f = np.clip(((qx - ax) * sx + (qy - ay) * sy) / self.seg_len2[j], 0.0, 1.0)
+        dx = qx - (ax + f * sx)
+        dy = qy - (ay + f * sy)
+        return dx * dx + dy * dy, f
 
     def _nearest(self, p: np.ndarray, block: int = 8192) -> tuple[np.ndarray, np.ndarray]:
-        """Arc length and distance of the nearest point for points (P, 2)."""
+        """Arc length and distance of the nearest point for points (P, 2).
+
+        Two passes of chunk pruning: the chunk with the lowest bound gives an exact upper bound (its best segment),
+        then every chunk whose lower bound does not exceed it (with a 1e-9 relative + 1e-9 m slack, far above the
+        rounding of either bound) is scanned. The minimum and its first segment are those of a full scan.
+        """
         n = len(p)
         s_out = np.empty(n)
         d_out = np.empty(n)
+        cen, rad = self._c_center, self._c_radius
+        offs = np.arange(self.chunk)
         for lo in range(0, n, block):
             q = p[lo:lo + block]
-            dc = np.sqrt(((q[:, None, :] - self._c_center[None]) ** 2).sum(-1))  # (B, chunks)
-            ub = (dc + self._c_radius).min(1)
-            cand = (dc - self._c_radius) <= ub[:, None]
-            pi, ci = np.nonzero(cand)  # grouped by point, chunks ascending
+            nq = len(q)
+            dc = np.sqrt((q[:, 0:1] - cen[None, :, 0]) ** 2 + (q[:, 1:2] - cen[None, :, 1]) ** 2)  # (B, chunks)
+            lb = dc - rad
+            c1 = np.argmin(lb, axis=1)
+            j1 = np.minimum(self._c_start[c1][:, None] + offs, len(self.a) - 1)  # (B, chunk), clamped tail
+            d2_1, _ = self._pair_d2_xy(np.repeat(q[:, 0], self.chunk), np.repeat(q[:, 1], self.chunk), j1.ravel())
+            ub = np.sqrt(d2_1.reshape(nq, self.chunk).min(1)) * (1 + 1e-9) + 1e-9
+            pi, ci = np.nonzero(lb <= ub[:, None])  # grouped by point, chunks ascending
             cnt = self._c_count[ci]
             pt = np.repeat(pi, cnt)
             first = np.repeat(self._c_start[ci], cnt)
             within = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
             j = first + within
-            d2, f = self._pair_d2(q[pt], j)
-            per_pt = np.bincount(pt, minlength=len(q))
+            d2, f = self._pair_d2_xy(q[pt, 0], q[pt, 1], j)
+            per_pt = np.bincount(pt, minlength=nq)
             starts = np.cumsum(per_pt) - per_pt
             best = np.minimum.reduceat(d2, starts)
             jmin = np.minimum.reduceat(np.where(d2 == np.repeat(best, per_pt), j, np.iinfo(np.int64).max), starts)

@@ -14,11 +14,11 @@ from typing import Any
 import numpy as np
 
 from dawam_core.se2 import to_local_xy
-from pipeline.pdm.context import SIM_TIMES_S, Mode, ReferenceInfo, SceneContext, prepare_context
-from pipeline.pdm.evaluate import aggregate, evaluate_states
+from pipeline.pdm.context import SIM_TIMES_S, Mode, PendingReference, ReferenceInfo, SceneContext, prepare_context
+from pipeline.pdm.evaluate import aggregate, eval_blocks, evaluate_states
 from pipeline.pdm.labels import LabelCol, Labels
-from pipeline.pdm.reference import plan_reference
-from pipeline.pdm.simulate import resample_poses, simulate
+from pipeline.pdm.reference import best_proposal, plan_reference, proposal_poses
+from pipeline.pdm.simulate import resample_columns, resample_poses, simulate, simulate_columns
 from pipeline.types import FUTURE_DT_S, PACIFICA, EgoSpec, PlainScene
 
 
@@ -36,10 +36,12 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
             prepended. None: the built-in PDM-Closed-style planner (:mod:`pipeline.pdm.reference`).
         ego_history: optional (H, 11) v2 history states in the local frame for HC.
         source: name used in error messages.
+
+    The reference is planned here and simulated and scored together with the first :func:`score` call's
+    candidates (or alone, when ``ctx.reference`` is read first): the same values either way.
     """
     ctx = prepare_context(scene, ego=ego, mode=mode, ego_history=ego_history, source=source)
     origin = ctx.world_from_local
-    init = ctx.init_state
     if reference_poses is not None:
         if reference_times_s is None or len(reference_times_s) != len(reference_poses):
             raise ValueError(f"{source}: reference_times_s must be given with reference_poses, same length")
@@ -47,18 +49,35 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
         local = np.concatenate([to_local_xy(rp[:, :2], origin), (rp[:, 2] - origin[2])[:, None]], axis=1)
         poses = np.concatenate([np.zeros((1, 3)), local], axis=0)[None]
         times = np.concatenate([[0.0], np.asarray(reference_times_s, np.float64)])
-        ref_xyh = resample_poses(poses, times, SIM_TIMES_S)
-        ref_states = simulate(ref_xyh, init, ego)
-        src = "given"
+        pending = PendingReference("given", resample_poses(poses, times, SIM_TIMES_S), _solve_reference)
+    else:
+        pending = PendingReference("pdm_closed_style", proposal_poses(ctx), _solve_reference)
+    return dataclasses.replace(ctx, pending_reference=pending)
+
+
+def _reference_info(source: str, ref_states: np.ndarray, ev: dict) -> ReferenceInfo:
+    masked = float(ev["progress_raw_m"][0] * ev["multiplier"][0])
+    labels = {k: float(v[0]) for k, v in ev.items() if isinstance(v, np.ndarray) and v.shape == (1,)}
+    return ReferenceInfo(states=np.ascontiguousarray(ref_states), source=source,
+                         raw_progress_m=float(ev["progress_raw_m"][0]), masked_progress_m=masked, labels=labels)
+
+
+def _solve_reference(ctx: SceneContext) -> ReferenceInfo:
+    """The reference simulated and scored on its own."""
+    p = ctx.pending_reference
+    if p.source == "given":
+        ref_states = simulate(p.poses, ctx.init_state, ctx.ego)
         ev = evaluate_states(ctx, ref_states)
     else:
-        ref_states, ev = plan_reference(ctx)
-        src = "pdm_closed_style"
-    masked = float(ev["progress_raw_m"][0] * ev["multiplier"][0])
-    info = ReferenceInfo(states=ref_states, source=src, raw_progress_m=float(ev["progress_raw_m"][0]),
-                         masked_progress_m=masked, labels={k: float(v[0]) for k, v in ev.items()
-                                                           if isinstance(v, np.ndarray) and v.shape == (1,)})
-    return dataclasses.replace(ctx, reference=info)
+        ref_states, ev = plan_reference(ctx, poses=p.poses)
+    return _reference_info(p.source, ref_states, ev)
+
+
+def _speed_fit_projection(ref_xyh: np.ndarray) -> np.ndarray:
+    """The speed-fit projection of :func:`pipeline.pdm.simulate.simulate` for these reference poses (same layout)."""
+    d = np.diff(ref_xyh, axis=1)
+    h = ref_xyh[:, :-1, 2]
+    return np.cos(h) * d[..., 0] + np.sin(h) * d[..., 1]
 
 
 def candidate_times_s(num_poses: int, dt_s: float) -> np.ndarray:
@@ -79,7 +98,7 @@ def score(ctx: SceneContext, candidates: np.ndarray, *, dt_s: float = FUTURE_DT_
         raise ValueError(f"candidates must be (K, T, 3) poses, got shape {cand.shape}")
     if not np.all(np.isfinite(cand)):
         raise ValueError("candidates contain non-finite values")
-    if ctx.reference is None:
+    if ctx.pending_reference is None:
         raise ValueError("SceneContext has no reference; build it with build_context()")
     timings: dict = {}
     t0 = time.perf_counter()
@@ -89,18 +108,55 @@ def score(ctx: SceneContext, candidates: np.ndarray, *, dt_s: float = FUTURE_DT_
         return Labels(mode=ctx.mode, nc=e, dac=e, ddc=e, ep=e, ttc=e, c=e, pdms=e, progress_raw_m=e,
                       collision_step=e, ttc_step=e, collision_agent=np.zeros(0, np.int64), dac_step=e, tlc=e, lk=e,
                       hc=e, epdms=e)
-    poses = np.concatenate([np.zeros((kk, 1, 3)), cand], axis=1)
     times = np.concatenate([[0.0], candidate_times_s(tt, dt_s)])
-    ref_xyh = resample_poses(poses, times, SIM_TIMES_S)
-    states = simulate(ref_xyh, ctx.init_state, ctx.ego)
-    timings["simulation"] = time.perf_counter() - t0
-    ev = evaluate_states(ctx, states, timings)
-    agg = aggregate(ctx, ev, ctx.reference.masked_progress_m)
+    # Bounded memory for any K: candidates go through simulation and evaluation in chunks (each >= 64 rows when K
+    # is, so that no matrix product changes its rounding); every label is per candidate.
+    parts = [_score_chunk(ctx, cand[c0:c1], times, timings) for c0, c1 in eval_blocks(kk, SCORE_CHUNK)]
+    ev = parts[0] if len(parts) == 1 else {
+        k: (np.concatenate([p[k] for p in parts]) if isinstance(v, np.ndarray) and v.ndim == 1 else v)
+        for k, v in parts[0].items()}
+    pend = ctx.pending_reference
+    agg = aggregate(ctx, ev, pend.info.masked_progress_m)
     timings["total"] = time.perf_counter() - t0
     return Labels(mode=ctx.mode, nc=ev["nc"], dac=ev["dac"], ddc=ev["ddc"], ep=agg["ep"], ttc=ev["ttc"], c=ev["c"],
                   pdms=agg["pdms"], progress_raw_m=ev["progress_raw_m"], collision_step=ev["collision_step"],
                   ttc_step=ev["ttc_step"], collision_agent=ev["collision_agent"], dac_step=ev["dac_step"],
                   tlc=ev["tlc"], lk=ev["lk"], hc=ev["hc"], epdms=agg["epdms"], timings_s=timings)
+
+
+SCORE_CHUNK = 4096  # candidates simulated and evaluated together (bounds the memory of one score call)
+
+
+def _score_chunk(ctx: SceneContext, cand: np.ndarray, times: np.ndarray, timings: dict) -> dict:
+    """Simulate and evaluate one chunk of candidates (K, T, 3); the first chunk also does a pending reference."""
+    t0 = time.perf_counter()
+    kk = cand.shape[0]
+    poses = np.concatenate([np.zeros((kk, 1, 3)), cand], axis=1)
+    ref_cols = resample_columns(poses, times, SIM_TIMES_S)  # (3, S, K)
+    pend = ctx.pending_reference
+    joint = pend.info is None
+    # The reference (if still pending) rides along in the same batch: its rows get their own speed fit (the GEMM
+    # as simulate() would do it alone) and their own evaluation block (comfort's GEMMs on exactly its rows);
+    # everything else is per row. So both come out exactly as if simulated and scored separately.
+    nr = pend.poses.shape[0] if joint else 0
+    if joint:
+        ref_cols = np.concatenate([np.ascontiguousarray(pend.poses.transpose(2, 1, 0)), ref_cols], axis=2)
+        groups = [(0, nr, _speed_fit_projection(pend.poses)), (nr, nr + kk, None)]
+    else:
+        groups = None
+    # Step-major columns all the way: (11, K, S) states, viewed as (K, S, 11) without a copy.
+    states = np.moveaxis(simulate_columns(ref_cols, ctx.init_state, ctx.ego, fit_groups=groups), 0, -1)
+    timings["simulation"] = timings.get("simulation", 0.0) + time.perf_counter() - t0
+    blocks = ([(0, nr)] if nr else []) + [(nr + b0, nr + b1) for b0, b1 in eval_blocks(kk)]
+    ev = evaluate_states(ctx, states, timings, blocks=blocks)
+    if joint:
+        ev_ref = {k: (v[:nr] if isinstance(v, np.ndarray) and v.shape[:1] == (nr + kk,) else v) for k, v in ev.items()}
+        ev = {k: (v[nr:] if isinstance(v, np.ndarray) and v.shape[:1] == (nr + kk,) else v) for k, v in ev.items()}
+        if pend.source == "given":
+            pend.info = _reference_info(pend.source, states[:1], ev_ref)
+        else:
+            pend.info = _reference_info(pend.source, *best_proposal(ctx, states[:nr], ev_ref))
+    return ev
 
 
 SCORE_FILE_KEYS = ("nc", "dac", "ddc", "ep", "ttc", "c", "pdms", "progress_raw_m", "collision_step", "ttc_step")

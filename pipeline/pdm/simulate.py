@@ -12,6 +12,13 @@ Two exact reformulations keep this fast without changing the numbers beyond floa
 
 NAVSIM's banded "jerk" matrix quirk (issues #52, #136) is kept: the regulariser is a ridge on the accelerations plus a
 single true jerk term on the last pair.
+
+Layout and batching (bit-identical results): candidates are simulated as step-major columns (one contiguous row of
+K values per step and state), the profile fit runs in cache-sized blocks, and the tracker steps all rows together.
+Every operation is per row except the speed-fit GEMM, whose BLAS rounding depends on the operand layout and, for
+small batches, on the batch size; its operand keeps the layout it always had (column-major, batch-independent), and
+:func:`simulate` derives it from its input array exactly as before. ``wrap_angle_fast`` is numpy's float modulo
+reproduced bit for bit where the argument is within one turn (most of the calls).
 """
 
 from __future__ import annotations
@@ -22,8 +29,36 @@ from functools import lru_cache
 
 import numpy as np
 
-from dawam_core.se2 import wrap_angle
 from pipeline.types import PACIFICA, EgoSpec
+
+_TWO_PI = 2.0 * np.pi
+
+
+def wrap_angle_fast(yaw_rad: np.ndarray) -> np.ndarray:
+    """:func:`dawam_core.se2.wrap_angle` (``(a + pi) % (2 pi) - pi``), bit for bit, without the slow float modulo
+    where it is not needed: for ``a + pi`` in [-2 pi, 4 pi) numpy's remainder is the exact ``fmod`` (the argument
+    itself, or minus 2 pi by Sterbenz' lemma) plus, for negative arguments, one rounded addition of 2 pi -- the same
+    operations are done here; anything else (and non-finite values) goes through numpy's remainder."""
+    y = np.asarray(yaw_rad, np.float64) + np.pi
+    r = np.where(y < 0.0, y + _TWO_PI, np.where(y >= _TWO_PI, y - _TWO_PI, y))
+    far = ~((y >= -_TWO_PI) & (y < 2.0 * _TWO_PI))
+    if far.any():
+        r[far] = y[far] % _TWO_PI
+    return r - np.pi
+
+
+def _wrap(yaw_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """:func:`wrap_angle_fast`, with a shortcut when every ``a + pi`` lies in [0, 2 pi) (then the remainder is the
+    argument itself)."""
+    y = yaw_rad + np.pi
+    if y.min() >= 0.0 and y.max() < _TWO_PI:  # NaN fails both tests and takes the general path
+        return np.subtract(y, np.pi, out=out)
+    r = wrap_angle_fast(yaw_rad)
+    if out is None:
+        return r
+    out[...] = r
+    return out
+
 
 SIM_DT_S = 0.1
 SIM_STEPS = 40  # 41 states incl. t0
@@ -67,19 +102,38 @@ class TrackerParams:
 DEFAULT_TRACKER = TrackerParams()
 
 
+def _resample_index(times_s: np.ndarray, out_times_s: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    t = np.clip(out_times_s, times_s[0], times_s[-1])
+    idx = np.clip(np.searchsorted(times_s, t, side="right") - 1, 0, len(times_s) - 2)
+    return idx, (t - times_s[idx]) / (times_s[idx + 1] - times_s[idx])
+
+
 def resample_poses(poses_xyh: np.ndarray, times_s: np.ndarray, out_times_s: np.ndarray) -> np.ndarray:
     """Linear interpolation of poses (K, T, 3) given at ``times_s`` (T,) to ``out_times_s`` (S,), headings unwrapped.
 
     Query times are clipped to ``[times_s[0], times_s[-1]]`` (a short trajectory holds its last pose), as nuPlan's
     ``InterpolatedTrajectory`` sampled by NAVSIM's ``get_trajectory_as_array``.
     """
-    t = np.clip(out_times_s, times_s[0], times_s[-1])
-    idx = np.clip(np.searchsorted(times_s, t, side="right") - 1, 0, len(times_s) - 2)
-    w = (t - times_s[idx]) / (times_s[idx + 1] - times_s[idx])
+    idx, w = _resample_index(times_s, out_times_s)
     p = poses_xyh.copy()
     p[..., 2] = np.unwrap(p[..., 2], axis=-1)
     a, b = p[:, idx], p[:, idx + 1]
+    # (The result's memory layout -- step-major, from the fancy index -- is part of what the labeler always did:
+    # :func:`simulate` derives its GEMM operand layout from it.)
     return a + (b - a) * w[None, :, None]
+
+
+def resample_columns(poses_xyh: np.ndarray, times_s: np.ndarray, out_times_s: np.ndarray) -> np.ndarray:
+    """:func:`resample_poses` as (3, S, K) columns x, y, heading (step-major: one contiguous row per step)."""
+    idx, w = _resample_index(times_s, out_times_s)
+    out = np.empty((3, len(out_times_s), poses_xyh.shape[0]))
+    for c in range(3):
+        col = np.ascontiguousarray(poses_xyh[..., c].T)  # (T, K)
+        if c == 2:
+            col = np.unwrap(col, axis=0)
+        a, b = col[idx], col[idx + 1]
+        out[c] = a + (b - a) * w[:, None]
+    return out
 
 
 @lru_cache(maxsize=8)
@@ -103,40 +157,64 @@ def _speed_fit_operator(n_disp: int, dt: float, jerk_penalty: float) -> np.ndarr
 def fit_profiles(poses_xyh: np.ndarray, dt: float = SIM_DT_S, params: TrackerParams = DEFAULT_TRACKER
                  ) -> tuple[np.ndarray, np.ndarray]:
     """Speed and curvature profiles (K, N-1) from reference poses (K, N, 3), as NAVSIM's batch LQR utils."""
+    poses_xyh = np.asarray(poses_xyh, np.float64)
+    cols = np.ascontiguousarray(poses_xyh.transpose(2, 1, 0))
     d = np.diff(poses_xyh, axis=1)
-    dth = wrap_angle(d[..., 2])
     h = poses_xyh[:, :-1, 2]
-    proj = np.cos(h) * d[..., 0] + np.sin(h) * d[..., 1]  # (K, M): displacement along the step's start heading
+    speed, curv = _fit_profiles_cols(cols[0], cols[1], cols[2], dt, params,
+                                     np.cos(h) * d[..., 0] + np.sin(h) * d[..., 1])
+    return np.ascontiguousarray(speed.T), np.ascontiguousarray(curv.T)
+
+
+def _fit_profiles_cols(rx: np.ndarray, ry: np.ndarray, rh: np.ndarray, dt: float, params: TrackerParams,
+                       proj: np.ndarray | None = None, cos_sin: tuple[np.ndarray, np.ndarray] | None = None
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """:func:`fit_profiles` on step-major (N, K) pose columns; returns (N-1, K) speed and curvature profiles.
+
+    The speed fit is one GEMM of the (K, N-1) projected displacements with the constant operator. BLAS results
+    depend on the operand layout for small batches, so the layout is the one the labeler always used: column-major
+    (what the projection of :func:`resample_poses` output gave), whose rows do not depend on the batch size;
+    ``proj`` overrides it with a precomputed (K, N-1) array (see :func:`simulate`).
+    """
+    dth = wrap_angle_fast(rh[1:] - rh[:-1])
+    if proj is None:
+        h = rh[:-1]
+        cos_h = np.cos(h) if cos_sin is None else cos_sin[0][:-1]
+        sin_h = np.sin(h) if cos_sin is None else cos_sin[1][:-1]
+        proj = (cos_h * (rx[1:] - rx[:-1]) + sin_h * (ry[1:] - ry[:-1])).T  # (K, M) column-major
     m = proj.shape[1]
-    x = proj @ _speed_fit_operator(m, float(dt), float(params.jerk_penalty)).T  # (K, M): v0, a_0..a_{M-2}
-    speed = x[:, :1] + np.concatenate([np.zeros((x.shape[0], 1)), np.cumsum(x[:, 1:] * dt, axis=1)], axis=1)
-    curv = _fit_curvature(dth, speed, dt, params.curvature_rate_penalty, params.initial_curvature_penalty)
+    x = proj @ _speed_fit_operator(m, float(dt), float(params.jerk_penalty)).T  # (K, M)
+    xt = x.T  # v0, a_0 .. a_{M-2} per column
+    speed = np.empty((m, x.shape[0]))
+    speed[0] = xt[0] + 0.0
+    speed[1:] = xt[:1] + np.cumsum(xt[1:] * dt, axis=0)
+    curv = _fit_curvature_cols(dth, speed, dt, params.curvature_rate_penalty, params.initial_curvature_penalty)
     return speed, curv
 
 
-def _fit_curvature(dth: np.ndarray, speed: np.ndarray, dt: float, rate_pen: float, init_pen: float) -> np.ndarray:
-    """Minimise sum (dth_i - dt v_i k_i)^2 + init_pen k_0^2 + rate_pen sum ((k_{i+1}-k_i)/dt)^2 (tridiagonal in k)."""
-    k, m = dth.shape
+def _fit_curvature_cols(dth: np.ndarray, speed: np.ndarray, dt: float, rate_pen: float, init_pen: float
+                        ) -> np.ndarray:
+    """:func:`_fit_curvature` on step-major (M, K) arrays: a batched Thomas sweep, one contiguous row per step."""
+    m = dth.shape[0]
     mu = rate_pen / dt**2
     diag = (dt * speed) ** 2
-    diag[:, 0] += init_pen
-    diag[:, :-1] += mu
-    diag[:, 1:] += mu
+    diag[0] += init_pen
+    diag[:-1] += mu
+    diag[1:] += mu
     off = -mu  # constant sub/super diagonal
     rhs = dt * speed * dth
-    # Thomas algorithm, vectorised over candidates.
-    cp = np.empty((k, m))
-    dp = np.empty((k, m))
-    cp[:, 0] = off / diag[:, 0]
-    dp[:, 0] = rhs[:, 0] / diag[:, 0]
+    cp = np.empty_like(diag)
+    dp = np.empty_like(diag)
+    cp[0] = off / diag[0]
+    dp[0] = rhs[0] / diag[0]
     for i in range(1, m):
-        den = diag[:, i] - off * cp[:, i - 1]
-        cp[:, i] = off / den
-        dp[:, i] = (rhs[:, i] - off * dp[:, i - 1]) / den
-    out = np.empty((k, m))
-    out[:, -1] = dp[:, -1]
+        den = diag[i] - off * cp[i - 1]
+        cp[i] = off / den
+        dp[i] = (rhs[i] - off * dp[i - 1]) / den
+    out = np.empty_like(diag)
+    out[-1] = dp[-1]
     for i in range(m - 2, -1, -1):
-        out[:, i] = dp[:, i] - cp[:, i] * out[:, i + 1]
+        out[i] = dp[i] - cp[i] * out[i + 1]
     return out
 
 
@@ -171,83 +249,169 @@ def simulate(ref_xyh: np.ndarray, init: np.ndarray, ego: EgoSpec = PACIFICA, dt:
     are linear in j, the chained A, B and g have closed forms in index sums (``_chain_constants``) and fixed-weight
     window sums of the curvature profile, which replaces NAVSIM's per-step 3x3 matrix products.
     """
-    kk, n, _ = ref_xyh.shape
-    speed_prof, curv_prof = fit_profiles(ref_xyh, dt, params)
-    n_prof = speed_prof.shape[1]
+    ref_xyh = np.asarray(ref_xyh, np.float64)
+    ref = np.ascontiguousarray(ref_xyh.transpose(2, 1, 0))  # (3, S, K)
+    # The speed-fit projection exactly as computed from this array: its memory layout (which follows the input's)
+    # picks the BLAS kernel, and small batches get layout-dependent rounding.
+    d = np.diff(ref_xyh, axis=1)
+    h = ref_xyh[:, :-1, 2]
+    proj = np.cos(h) * d[..., 0] + np.sin(h) * d[..., 1]
+    return np.ascontiguousarray(simulate_columns(ref, init, ego, dt, params, proj=proj).transpose(1, 2, 0))
+
+
+SIM_BLOCK = 4096  # candidates stepped together: (K,) rows per step, few numpy calls per candidate
+
+
+def simulate_columns(ref: np.ndarray, init: np.ndarray, ego: EgoSpec = PACIFICA, dt: float = SIM_DT_S,
+                     params: TrackerParams = DEFAULT_TRACKER, block: int | None = None,
+                     proj: np.ndarray | None = None,
+                     fit_groups: list[tuple[int, int, np.ndarray | None]] | None = None) -> np.ndarray:
+    """:func:`simulate` on step-major reference columns ``ref`` (3, S, K) (x, y, heading); returns the states as
+    (len(StateCol), K, S) columns (``np.moveaxis(out, 0, -1)`` is the (K, S, 11) state array).
+
+    The speed fit is the only step whose rounding can depend on the batch (a BLAS GEMM): its rows are fitted in
+    ``fit_groups`` -- (start, stop, proj) row ranges, fitted on their own from the given projection array (its
+    layout and row count decide the kernel, see :func:`simulate`) or, for None, in the column-major layout whose rows
+    do not depend on the batch. Default: one group, with ``proj``. Everything else is per row, so the rows are then
+    stepped together in blocks of ``block``.
+    """
+    kk = ref.shape[2]
+    groups = fit_groups if fit_groups is not None else [(0, kk, proj)]
+    setup = _setup(ref, dt, params, groups)
+    out = np.empty((len(StateCol), kk, ref.shape[1]))
+    for b0, b1 in _blocks(kk, SIM_BLOCK if block is None else block):
+        st = _step_loop(ref[:, :, b0:b1], tuple(x[..., b0:b1] for x in setup), init, ego, dt, params)
+        for c0, c1 in _blocks(b1 - b0, SETUP_BLOCK, 1):  # transpose in cache-sized pieces
+            out[:, b0 + c0:b0 + c1] = st[:, :, c0:c1].transpose(0, 2, 1)
+    return out
+
+
+def _blocks(kk: int, block: int, min_rows: int = 64) -> list[tuple[int, int]]:
+    """[start, stop) blocks of at most ``block`` rows; a last block shorter than ``min_rows`` joins the previous."""
+    starts = list(range(0, kk, max(block, 1)))
+    if len(starts) > 1 and kk - starts[-1] < min_rows:
+        starts.pop()
+    bounds = starts + [kk]
+    return list(zip(bounds[:-1], bounds[1:]))
+
+
+SETUP_BLOCK = 512  # candidates per profile-fit pass: its (S, B) temporaries stay small (no page-faulting churn)
+
+
+def _setup(ref: np.ndarray, dt: float, params: TrackerParams, groups: list[tuple[int, int, np.ndarray | None]]
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Per-step inputs of the step loop for all rows: curvature window sums (n-1, 5, K), reference speeds (n-1, K)
+    and the reference headings' sin/cos (n, K), fitted group by group (see :func:`simulate_columns`)."""
+    _, n, kk = ref.shape
+    rx, ry, rh = ref[0], ref[1], ref[2]
+    hzn = params.horizon
+    cst = _chain_constants(hzn)
+    ksum = np.empty((n - 1, 5, kk))
+    v_ref_all = np.empty((n - 1, kk))
+    sr_all, cr_all = np.empty((n, kk)), np.empty((n, kk))
+    units = [(g0 + s0, g0 + s1, proj) if proj is not None else (g0 + s0, g0 + s1, None)
+             for g0, g1, proj in groups for s0, s1 in _blocks(g1 - g0, g1 - g0 if proj is not None else SETUP_BLOCK)]
+    for s0, s1, proj in units:
+        np.sin(rh[:, s0:s1], out=sr_all[:, s0:s1])
+        np.cos(rh[:, s0:s1], out=cr_all[:, s0:s1])
+        speed_prof, curv_prof = _fit_profiles_cols(rx[:, s0:s1], ry[:, s0:s1], rh[:, s0:s1], dt, params, proj,
+                                                   (cr_all[:, s0:s1], sr_all[:, s0:s1]))  # (n-1, b)
+        n_prof = speed_prof.shape[0]
+        # Curvature windows: step k uses profile[k : k + hzn], padded with the last value (NAVSIM). The window sums
+        # are numpy's matmul over a sliding-window view of the (b, n-1+hzn+1) row-major padded profile, as always.
+        curv_rows = curv_prof.T
+        kap_pad = np.concatenate([curv_rows, np.repeat(curv_rows[:, -1:], hzn + 1, axis=1)], axis=1)
+        win = np.lib.stride_tricks.sliding_window_view(kap_pad, hzn, axis=1)[:, : n - 1]  # (b, n-1, hzn)
+        ksum[:, :, s0:s1] = (win @ cst["w"]).transpose(1, 2, 0)  # (n-1, 5, b)
+        v_ref_all[:, s0:s1] = speed_prof[np.minimum(np.arange(n - 1) + hzn, n_prof - 1)]
+    return ksum, v_ref_all, sr_all, cr_all
+
+
+def _step_loop(ref: np.ndarray, setup: tuple[np.ndarray, ...], init: np.ndarray, ego: EgoSpec, dt: float,
+               params: TrackerParams) -> np.ndarray:
+    """The tracker + bicycle steps for a block of rows; returns (len(StateCol), S, B) step-major states."""
+    _, n, kk = ref.shape
+    rx, ry, rh = ref[0], ref[1], ref[2]
+    ksum, v_ref_all, sr_all, cr_all = setup
     hzn = params.horizon
     wb = ego.wheel_base_m
     cst = _chain_constants(hzn)
-    # Curvature windows: step k uses profile[k : k + hzn], padded with the last value (NAVSIM).
-    kap_pad = np.concatenate([curv_prof, np.repeat(curv_prof[:, -1:], hzn + 1, axis=1)], axis=1)
-    win = np.lib.stride_tricks.sliding_window_view(kap_pad, hzn, axis=1)[:, : n - 1]  # (K, n-1, hzn)
-    ksum = win @ cst["w"]  # (K, n-1, 5)
-    ref_idx = np.minimum(np.arange(n - 1) + hzn, n_prof - 1)
-    v_ref_all = speed_prof[:, ref_idx]
-    sr_all, cr_all = np.sin(ref_xyh[..., 2]), np.cos(ref_xyh[..., 2])
-    out = np.zeros((kk, n, len(StateCol)))
-    out[:, 0] = init
-    x = np.zeros(kk) + init[StateCol.X]
-    y = np.zeros(kk) + init[StateCol.Y]
+    out = np.zeros((n, len(StateCol), kk))  # step-major: one contiguous (11, B) slab per step
+    out[0] = init[:, None]
+    pos = np.empty((2, kk))  # x, y stacked: the position update is one operation for both
+    pos[0] = np.zeros(kk) + init[StateCol.X]
+    pos[1] = np.zeros(kk) + init[StateCol.Y]
     th = np.zeros(kk) + init[StateCol.YAW]
     v = np.zeros(kk) + init[StateCol.VX]
     a = np.zeros(kk) + init[StateCol.AX]
     dl = np.zeros(kk) + init[StateCol.STEER]
     om = np.zeros(kk) + init[StateCol.YAW_RATE]
+    ref_xy = np.stack([rx, ry], axis=1)  # (n, 2, B)
     q0, q1, q2 = params.q_lat
     long_gain = -1.0 / (hzn * dt * params.q_long * hzn * dt + params.r_long) * (hzn * dt) * params.q_long
     s1, s2 = cst["s1"], cst["s2"]
     ba, bb, bc = cst["b0"]
     b2 = hzn * dt
-    cos_th = np.cos(th)
-    sin_th = np.sin(th)
+    c_acc = dt / (dt + params.accel_tau_s)
+    c_steer = dt / (dt + params.steer_tau_s)
+    dt2, mdt, mdt2, c_b1, c_b0 = dt * dt, -dt, -dt * dt, dt * dt / wb, dt**3 / wb
+    b2q2, den2 = b2 * q2, b2 * q2 * b2
+    stop_v, max_steer, stop_gain = params.stopping_speed_mps, params.max_steer_rad, -params.stopping_gain
+    ref_slow = v_ref_all <= stop_v
+    ref_slow_any = ref_slow.any(axis=1).tolist()
+    cs = np.empty((2, kk))  # cos, sin of the heading
+    np.cos(th, out=cs[0])
+    np.sin(th, out=cs[1])
     tan_dl = np.tan(dl)
+    X, Y, YAW, VX, AX, STEER, STEER_RATE, YAW_RATE, YAW_ACC = (int(c) for c in (
+        StateCol.X, StateCol.Y, StateCol.YAW, StateCol.VX, StateCol.AX, StateCol.STEER, StateCol.STEER_RATE,
+        StateCol.YAW_RATE, StateCol.YAW_ACC))
+    assert Y == X + 1
     for k in range(n - 1):
-        v_ref = v_ref_all[:, k]
-        stop = (v_ref <= params.stopping_speed_mps) & (v <= params.stopping_speed_mps)
-        a_cmd = np.where(stop, -params.stopping_gain * (v - v_ref), long_gain * (v - v_ref))
+        v_ref = v_ref_all[k]
+        stop = ref_slow[k] & (v <= stop_v) if ref_slow_any[k] else None
+        if stop is not None and not stop.any():
+            stop = None  # np.where(all False, a, b) is b
+        dv = v - v_ref
+        a_cmd = long_gain * dv if stop is None else np.where(stop, stop_gain * dv, long_gain * dv)
         # Lateral LQR: error state at the reference pose of the *current* index.
-        dx, dy = x - ref_xyh[:, k, 0], y - ref_xyh[:, k, 1]
-        e_lat = -dx * sr_all[:, k] + dy * cr_all[:, k]
-        e_head = wrap_angle(th - ref_xyh[:, k, 2])
+        d = pos - ref_xy[k]
+        e_lat = -d[0] * sr_all[k] + d[1] * cr_all[k]
+        e_head = _wrap(th - rh[k])
         al = a_cmd * dt  # linearisation speeds v_j = v + al * j
-        p_ = dt * (hzn * v + al * s1)  # sum_j v_j dt
-        sq = dt * dt * (hzn * v * v + 2 * v * al * s1 + al * al * s2)  # sum_j (v_j dt)^2
+        hv = hzn * v
+        vv = v * v
+        va = v * al
+        aa = al * al
+        p_ = dt * (hv + al * s1)  # sum_j v_j dt
+        sq = dt2 * (hv * v + 2 * v * al * s1 + aa * s2)  # sum_j (v_j dt)^2
         q_ = p_ / wb
         r_ = (p_ * p_ - sq) / (2 * wb)
-        b1 = dt * dt / wb * (v * s1 + al * s2)
-        b0 = dt**3 / wb * (v * v * ba + v * al * bb + al * al * bc)
-        ks = ksum[:, k]
-        g1 = -dt * (v * ks[:, 0] + al * ks[:, 1])
-        g0 = -dt * dt * (v * v * ks[:, 2] + v * al * ks[:, 3] + al * al * ks[:, 4])
+        b1 = c_b1 * (v * s1 + al * s2)
+        b0 = c_b0 * (vv * ba + va * bb + aa * bc)
+        ks = ksum[k]
+        g1 = mdt * (v * ks[0] + al * ks[1])
+        g0 = mdt2 * (vv * ks[2] + va * ks[3] + aa * ks[4])
         z0 = e_lat + p_ * e_head + r_ * dl + g0
-        z1 = e_head + q_ * dl + g1
-        z1 = wrap_angle(z1)  # NAVSIM wraps with arctan2(sin, cos): same value up to rounding
+        z1 = _wrap(e_head + q_ * dl + g1)  # NAVSIM wraps with arctan2(sin, cos): same value up to rounding
         # z2 = steer angle, already within +-pi/3: its wrap is the identity.
-        steer_rate_cmd = -(b0 * q0 * z0 + b1 * q1 * z1 + b2 * q2 * dl) / (b0 * q0 * b0 + b1 * q1 * b1 + b2 * q2 * b2
-                                                                        + params.r_lat)
-        steer_rate_cmd = np.where(stop, 0.0, steer_rate_cmd)
+        b0q0, b1q1 = b0 * q0, b1 * q1
+        steer_rate_cmd = -(b0q0 * z0 + b1q1 * z1 + b2q2 * dl) / (b0q0 * b0 + b1q1 * b1 + den2 + params.r_lat)
+        if stop is not None:
+            steer_rate_cmd = np.where(stop, 0.0, steer_rate_cmd)
         # Kinematic bicycle with first-order command lag; integration uses the old speed, heading and steer.
-        a_new = dt / (dt + params.accel_tau_s) * (a_cmd - a) + a
-        d_target = dt * steer_rate_cmd + dl
-        d_filt = dt / (dt + params.steer_tau_s) * (d_target - dl) + dl
-        d_rate = (d_filt - dl) / dt
-        x_new = x + v * cos_th * dt
-        y_new = y + v * sin_th * dt
-        th_new = wrap_angle(th + v * tan_dl / wb * dt)
-        v_new = v + a_new * dt
-        dl_new = np.clip(dl + d_rate * dt, -params.max_steer_rad, params.max_steer_rad)
+        st = out[k + 1]
+        a_new = np.add(c_acc * (a_cmd - a), a, out=st[AX])
+        d_filt = c_steer * ((dt * steer_rate_cmd + dl) - dl) + dl
+        d_rate = np.divide(d_filt - dl, dt, out=st[STEER_RATE])
+        np.add(pos, v * cs * dt, out=st[X:Y + 1])  # x + v cos(th) dt, y + v sin(th) dt
+        th_new = _wrap(th + v * tan_dl / wb * dt, out=st[YAW])
+        v_new = np.add(v, a_new * dt, out=st[VX])
+        dl_new = np.clip(dl + d_rate * dt, -max_steer, max_steer, out=st[STEER])
         tan_dl = np.tan(dl_new)
-        om_new = v_new * tan_dl / wb
-        st = out[:, k + 1]
-        st[:, StateCol.X] = x_new
-        st[:, StateCol.Y] = y_new
-        st[:, StateCol.YAW] = th_new
-        st[:, StateCol.VX] = v_new
-        st[:, StateCol.AX] = a_new
-        st[:, StateCol.STEER] = dl_new
-        st[:, StateCol.STEER_RATE] = d_rate
-        st[:, StateCol.YAW_RATE] = om_new
-        st[:, StateCol.YAW_ACC] = (om_new - om) / dt
-        x, y, th, v, a, dl, om = x_new, y_new, th_new, v_new, a_new, dl_new, om_new
-        cos_th, sin_th = np.cos(th), np.sin(th)
-    return out
+        om_new = np.divide(v_new * tan_dl, wb, out=st[YAW_RATE])
+        np.divide(om_new - om, dt, out=st[YAW_ACC])
+        pos, th, v, a, dl, om = st[X:Y + 1], th_new, v_new, a_new, dl_new, om_new
+        np.cos(th, out=cs[0])
+        np.sin(th, out=cs[1])
+    return out.transpose(1, 0, 2)
