@@ -746,10 +746,6 @@ class SceneDataset:
         key, p = self._read(i, (M_NPZ, M_JSON, M_CAM0, M_CAM1))
         return decode_observation(p, where=self.where(i), key=key)
 
-    def shard_of(self, i: int) -> tuple[int, int]:
-        """(shard position, row within shard) of scene ``i``."""
-        return self._rows[i]
-
     def close(self) -> None:
         for rd in self._readers:
             rd.close()
