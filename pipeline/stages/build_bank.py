@@ -12,7 +12,6 @@ import numpy as np
 from bank.schema import INFO_FILE, META_FILE, POSES_10HZ_FILE, POSES_FILE
 from dawam_core.config import field_help, to_dict
 from dawam_core.console import eprint, progress
-from dawam_core.io import sha256_file
 from dawam_core.manifest import read_manifest
 from pipeline.formats.shard import SceneDataset, list_shards
 from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
@@ -116,11 +115,10 @@ def _vocab_unit(p: _VocabParams, out: Outputs) -> dict[str, Any]:
         return {"skipped": f"only {len(p2)} bank entries"}
     vocab = build_vocabulary(p2, p.k, seed=p.cfg.seed, iters=p.cfg.kmeans_iters, device=p.cfg.device)
     path = write_vocab(out.out_dir, vocab)
-    out.path(path.name)
     cov = coverage(p2[:p.num_experts], vocab)
     eprint(f"build-bank: vocab_{p.k}: expert→nearest entry ADE p50 {_get(cov, 'p50'):.3f} m, "
            f"p90 {_get(cov, 'p90'):.3f} m, max {_get(cov, 'max'):.3f} m")
-    return {"file": path.name, "sha256": sha256_file(path), "coverage_ade_m": cov}
+    return {"file": path.name, "sha256": out.sha256(path.name), "coverage_ade_m": cov}
 
 
 def run_build_bank(shard_dirs: list[str | Path], out_dir: str | Path, cfg: BuildBankConfig) -> dict[str, Any]:

@@ -16,9 +16,9 @@ from typing import Any
 
 from dawam_core.config import field_help, manifest_config, to_dict
 from dawam_core.console import eprint
-from dawam_core.io import ArtifactError, safe_name, sha256_file
+from dawam_core.io import ArtifactError, safe_name
 from dawam_core.manifest import read_manifest
-from pipeline.formats.shard import SHARD_FORMAT_VERSION, index_path, write_shard
+from pipeline.formats.shard import SHARD_FORMAT_VERSION, write_shard
 from pipeline.scenes import SceneConfig, cut_scenes
 from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
 from pipeline.types import LAYOUT_VERSION
@@ -85,10 +85,9 @@ def _convert_one(params: _Params, out: Outputs) -> dict[str, Any]:
     rel = f"shards/{params.split}/{params.stem}.tar"
     shard = out.path(rel)
     write_shard(shard, scenes)
-    out.path(f"{rel}.idx.npy")
     return {
         "input": str(params.log_path),
-        "input_sha256": sha256_file(params.log_path),
+        "input_sha256": out.input_sha256["log"],
         "file": rel,
         "split": params.split,
         "log_id": log.log_id,
@@ -96,8 +95,8 @@ def _convert_one(params: _Params, out: Outputs) -> dict[str, Any]:
         "num_scenes": len(scenes),
         "scene_ids": [s.obs.scene_id for s in scenes],
         "skipped": dict(sorted(skipped.items())),
-        "shard_sha256": sha256_file(shard),
-        "index_sha256": sha256_file(index_path(shard)),
+        "shard_sha256": out.sha256(rel),
+        "index_sha256": out.sha256(f"{rel}.idx.npy"),
         "shard_bytes": shard.stat().st_size,
     }
 

@@ -83,9 +83,10 @@ class _Params:
     ego: str = "log"
 
 
-def check_shard_hash(shard: ShardEntry, want: str) -> None:
-    """The shard on disk is the one the shard manifest describes (catches any damaged or replaced byte)."""
-    if sha256_file(shard.path) != want:
+def check_shard_hash(shard: ShardEntry, want: str, out: Outputs) -> None:
+    """The shard on disk is the one the shard manifest describes (catches any damaged or replaced byte); its hash
+    is the one the runner computed for the unit key (input role ``shard``)."""
+    if out.input_sha256["shard"] != want:
         raise ArtifactError(f"{shard.path}: content differs from the sha256 in its manifest (damaged or replaced "
                             "since convert; re-run convert)")
 
@@ -101,7 +102,7 @@ def with_ego(scenes: list[Scene], ego: str) -> list[Scene]:
 
 
 def _label_one(p: _Params, out: Outputs) -> dict[str, Any]:
-    check_shard_hash(p.shard, p.shard_sha256)
+    check_shard_hash(p.shard, p.shard_sha256, out)
     traj = load_trajectories(p.vocab_path)
     scenes = with_ego(list(iter_shard(p.shard.path, p.shard.num_scenes, p.shard.scene_ids)), p.ego)
     vocab_labels, expert_labels = label_scenes(scenes, traj, p.mode)

@@ -42,7 +42,7 @@ class _Params:
 
 def _mine_one(p: _Params, out: Outputs) -> dict[str, Any]:
     cfg = p.cfg
-    check_shard_hash(p.shard, p.shard_sha256)
+    check_shard_hash(p.shard, p.shard_sha256, out)
     columns = [c.name for c in LabelCol]
     bank = bank_handle(p.bank_dir, cfg.distance)
     scenes = list(iter_shard(p.shard.path, p.shard.num_scenes, p.shard.scene_ids))

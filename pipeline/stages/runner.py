@@ -64,11 +64,23 @@ class Unit:
 
 
 class Outputs:
-    """Where a unit function writes: :meth:`path` validates and registers each output's relative name."""
+    """Where a unit function writes: :meth:`path` validates and registers each output's relative name.
 
-    def __init__(self, out_dir: Path):
+    ``input_sha256`` holds the content hash of each of the unit's inputs (role → sha256), already computed for the
+    unit key, and :meth:`sha256` hashes an output once for both the unit's summary and its completion record.
+    """
+
+    def __init__(self, out_dir: Path, input_sha256: dict[str, str] | None = None):
         self.out_dir = out_dir
         self.files: list[str] = []
+        self.input_sha256: dict[str, str] = dict(input_sha256 or {})
+        self._sha256: dict[str, str] = {}
+
+    def sha256(self, rel: str) -> str:
+        """sha256 of a written output (computed once; call it after the file is complete)."""
+        if rel not in self._sha256:
+            self._sha256[rel] = sha256_file(self.path(rel))
+        return self._sha256[rel]
 
     def path(self, rel: str) -> Path:
         p = inside(self.out_dir, rel, "output path")
@@ -139,12 +151,12 @@ def _execute(job: _Job) -> dict[str, Any]:
         rec = _record_is_current(record_path, key, job.out_dir)
         if rec is not None:
             return {"summary": rec["summary"], "inputs": inputs, "resumed": True}
-    outputs = Outputs(job.out_dir)
+    outputs = Outputs(job.out_dir, {role: v["sha256"] for role, v in inputs.items()})
     summary = job.fn(unit.params, outputs)
     record = {
         "stage": job.stage, "format_version": job.format_version, "unit": unit.name, "key": key,
         "config_sha256": job.config_sha256, "inputs": inputs, "key_extra": unit.key_extra,
-        "outputs": {rel: sha256_file(job.out_dir / rel) for rel in sorted(outputs.files)},
+        "outputs": {rel: outputs.sha256(rel) for rel in sorted(outputs.files)},
         "summary": summary,
     }
     atomic_write_json(record_path, record)

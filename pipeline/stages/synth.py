@@ -36,7 +36,8 @@ def _write_one(p: _Params, out: Outputs) -> dict[str, Any]:
     name = log_name(p.seed, p.index)
     log = generate_log(p.seed, p.index, p.cfg)
     write_log(log, out.path(name))
-    return {"file": name, "frames": int(len(log.pose_time_ns)), "agents": int(len(set(log.agents.track_id.tolist()))),
+    return {"file": name, "sha256": out.sha256(name), "frames": int(len(log.pose_time_ns)),
+            "agents": int(len(set(log.agents.track_id.tolist()))),
             "scenario": log.map_name.removeprefix("synth_")}
 
 
@@ -59,11 +60,9 @@ def run_synth(out_dir: Path, num_logs: int, seed: int, cfg: SynthConfig, workers
             scenarios[s] = scenarios.get(s, 0) + 1
         ok = result.summaries
         counts = {"logs": len(ok), "failed": len(result.rejected), "scenarios": dict(sorted(scenarios.items()))}
-        from dawam_core.io import sha256_file
-
         write_stage_manifest(out, "synth", result, config={**to_dict(cfg), "seed": int(seed), "num_logs": num_logs},
                              inputs={}, counts=counts,
-                             extra={"outputs": {v["file"]: sha256_file(out / v["file"]) for v in ok}})
+                             extra={"outputs": {v["file"]: v["sha256"] for v in ok}})
     eprint(f"synth: {counts['logs']} logs in {out} ({len(ok) - result.resumed} written, {result.resumed} already "
            f"there, "
            f"{counts['failed']} failed)")
