@@ -163,6 +163,18 @@ def perturb_heading(poses: np.ndarray, yaw_offsets_rad: Any) -> np.ndarray:
     return out.astype(p.dtype, copy=False)
 
 
+def constant_curvature_trajectories(kappa_1pm: np.ndarray, accel_mps2: np.ndarray, v0_mps: float) -> np.ndarray:
+    """(K, 40, 3) rear-axle poses at 0.1 .. 4.0 s of K constant-curvature / constant-acceleration motions from t0
+    (speed clamped at 0), integrated at the midpoint heading of each 0.1 s step: a synthetic candidate set."""
+    kappa = np.asarray(kappa_1pm, np.float64)[:, None]
+    t = np.arange(1, POSES_10HZ + 1) * 0.1
+    v = np.maximum(v0_mps + np.asarray(accel_mps2, np.float64)[:, None] * t, 0.0)
+    th = kappa * np.cumsum(v * 0.1, axis=1)
+    x = np.cumsum(v * 0.1 * np.cos(th - kappa * v * 0.05), axis=1)
+    y = np.cumsum(v * 0.1 * np.sin(th - kappa * v * 0.05), axis=1)
+    return np.stack([x, y, th], -1)
+
+
 def resample_10hz_to_2hz(poses_10hz: np.ndarray) -> np.ndarray:
     """(..., 40, 3) at 0.1 .. 4.0 s -> (..., 8, 3) at 0.5 .. 4.0 s (rows 4, 9, ..., 39; exact, no interpolation)."""
     p = _check(poses_10hz, "poses_10hz")

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import os
-import pickle
 import statistics
 import tempfile
 import time
@@ -52,7 +51,6 @@ def main() -> None:
     x, y = res.log.ego_xyz_m[0, :2]
     window = (x - 120.0, y - 120.0, x + 120.0, y + 120.0)
     rows = [
-        ("plain pickle.loads (unsafe, reference)", lambda: pickle.loads(data)),
         ("restricted load_pickle", lambda: load_pickle(pkl)),
         ("map: open + read whole map", lambda: NuPlanMap(gpkg).read()),
         ("map: open + read 240 m window", lambda: NuPlanMap(gpkg).read(window)),

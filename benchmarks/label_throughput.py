@@ -220,15 +220,11 @@ def av2_scenes(root: Path, every: int = 6) -> dict[str, list]:
 
 def vocabulary(k: int, rng: np.random.Generator, v0: float = 10.0) -> np.ndarray:
     """K constant-curvature/constant-acceleration trajectories (K, 8, 3) at 0.5 s, rear-axle frame."""
+    from bank.augment import constant_curvature_trajectories
+
     kappa = rng.uniform(-0.06, 0.06, k)
     acc = rng.uniform(-6.0, 3.0, k)
-    t = np.arange(1, 41) * 0.1
-    v = np.maximum(v0 + acc[:, None] * t, 0.0)
-    s = np.cumsum(v * 0.1, axis=1)
-    th = kappa[:, None] * s
-    x = np.cumsum(v * 0.1 * np.cos(th - kappa[:, None] * v * 0.05), axis=1)
-    y = np.cumsum(v * 0.1 * np.sin(th - kappa[:, None] * v * 0.05), axis=1)
-    return np.stack([x, y, th], -1)[:, 4::5]
+    return constant_curvature_trajectories(kappa, acc, v0)[:, 4::5]
 
 
 def scene_kinds(kinds: tuple[str, ...], av2_root: Path) -> dict[str, list[tuple[PlainScene, EgoSpec]]]:

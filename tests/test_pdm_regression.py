@@ -180,16 +180,12 @@ def test_batch_split_does_not_change_labels() -> None:
 
 def _vocabulary(k: int, rng: np.random.Generator, v0: float, dt: float) -> np.ndarray:
     """Constant-curvature / constant-acceleration trajectories at ``dt`` spacing up to 4 s, (k, 4/dt, 3)."""
+    from bank.augment import constant_curvature_trajectories
+
     kappa = rng.uniform(-0.08, 0.08, k)
     acc = rng.uniform(-7.0, 4.0, k)
-    t = np.arange(1, 41) * 0.1
-    v = np.maximum(v0 + acc[:, None] * t, 0.0)
-    s = np.cumsum(v * 0.1, axis=1)
-    th = kappa[:, None] * s
-    x = np.cumsum(v * 0.1 * np.cos(th - kappa[:, None] * v * 0.05), axis=1)
-    y = np.cumsum(v * 0.1 * np.sin(th - kappa[:, None] * v * 0.05), axis=1)
     step = int(round(dt / 0.1))
-    return np.stack([x, y, th], -1)[:, step - 1::step]
+    return constant_curvature_trajectories(kappa, acc, v0)[:, step - 1::step]
 
 
 def _candidates(expert_10hz: np.ndarray, rng: np.random.Generator, v0: float, n_vocab: int) -> tuple[np.ndarray,

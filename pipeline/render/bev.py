@@ -22,7 +22,7 @@ from pipeline.types import DRIVABLE_LAYERS, LANE_LAYERS, STATIC_TYPES, EgoSpec, 
 
 BGR = tuple[int, int, int]
 
-# Colours (BGR). Failure kinds match pipeline.mine.FAILURE_NAMES. The highlight (magenta) is used for nothing else:
+# Colours (BGR). Failure kinds match pipeline.mining.FAILURE_NAMES. The highlight (magenta) is used for nothing else:
 # bicycles are teal and DDC violet, so an outlined agent is never mistaken for a bicycle.
 FAILURE_BGR: Final[dict[str, BGR]] = {
     "collision": (40, 40, 235), "offroad": (0, 150, 255), "ttc": (0, 225, 255), "ddc": (255, 110, 150),

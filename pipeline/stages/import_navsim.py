@@ -161,7 +161,8 @@ def run_import_navsim(logs: Path, maps_root: Path, out_dir: Path, *, sensor_blob
                            format_version=NAVSIM_IMPORT_VERSION, workers=cfg.workers, force=cfg.force,
                            unit_word="log")
         rejected = list(result.rejected)
-        for t in sorted(set(flt.tokens or ()) - found):
+        logs_rejected, missing = len(rejected), sorted(set(flt.tokens or ()) - found)
+        for t in missing:
             reason = "scene token of the filter is in none of the logs (or its window is too short / has no route)"
             rejected.append({"input": f"token {t}", "reason": reason})
             eprint(f"import-navsim: rejected token {t}: {reason}")
@@ -170,9 +171,8 @@ def run_import_navsim(logs: Path, maps_root: Path, out_dir: Path, *, sensor_blob
         scenes = sorted(({"token": s["token"], "log_name": rec["log_name"], "t0_ns": s["t0_ns"],
                           "frame_idx": s["frame_idx"], "file": rec["file"]}
                          for rec in result.summaries for s in rec["scenes"]), key=lambda s: (s["file"], s["t0_ns"]))
-        counts = {"logs": len(paths), "logs_written": len(written), "logs_rejected": len(result.rejected) -
-                  len(set(flt.tokens or ()) - found), "logs_without_scenes": len(no_scenes), "scenes": len(scenes),
-                  "tokens_missing": len(set(flt.tokens or ()) - found)}
+        counts = {"logs": len(paths), "logs_written": len(written), "logs_rejected": logs_rejected,
+                  "logs_without_scenes": len(no_scenes), "scenes": len(scenes), "tokens_missing": len(missing)}
         write_stage_manifest(out_dir, "import-navsim", result, config=config, inputs=result.input_hashes,
                              counts=counts, extra={"logs": written, "scenes": scenes,
                                                    "logs_without_scenes": sorted(no_scenes),
