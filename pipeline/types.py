@@ -289,6 +289,9 @@ class PlainScene:
         map_poly_layer: (M,) str (:data:`MAP_LAYERS`); ``map_poly_id`` (M,) str.
         route_lane_ids: (R,) str on-route lane ids.
         centerline: (C, 3) route centerline ``x, y, heading``.
+        red_light_ids: (L,) str ids of on-route lane connectors (``map_poly_id`` of LANE_CONNECTOR polygons) that
+            have a traffic light; empty when the source has no traffic-light states (optional key).
+        red_light_on: (F, L) bool, the light is red at 0.1 s frame f (zero-order hold of the source's states).
     """
 
     ego: np.ndarray
@@ -302,6 +305,8 @@ class PlainScene:
     map_poly_id: np.ndarray
     route_lane_ids: np.ndarray
     centerline: np.ndarray
+    red_light_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, "<U1"))
+    red_light_on: np.ndarray = field(default_factory=lambda: np.zeros((AGENT_FRAMES, 0), bool))
 
     KEYS: tuple[str, ...] = (
         "ego",
@@ -316,9 +321,14 @@ class PlainScene:
         "route_lane_ids",
         "centerline",
     )
+    OPTIONAL_KEYS: tuple[str, ...] = ("red_light_ids", "red_light_on")
 
     def to_arrays(self) -> dict[str, np.ndarray]:
-        return {k: getattr(self, k) for k in self.KEYS}
+        """The required keys, plus the optional ones when they hold anything."""
+        out = {k: getattr(self, k) for k in self.KEYS}
+        if len(self.red_light_ids):
+            out.update({k: getattr(self, k) for k in self.OPTIONAL_KEYS})
+        return out
 
     @classmethod
     def from_arrays(cls, arrays: dict[str, np.ndarray] | np.lib.npyio.NpzFile, source: str = "<arrays>") -> PlainScene:
@@ -327,6 +337,10 @@ class PlainScene:
         if missing:
             raise ValueError(f"{source}: missing scene keys {missing}")
         vals = {k: np.asarray(arrays[k]) for k in cls.KEYS}
+        has_lights = "red_light_ids" in arrays or "red_light_on" in arrays
+        red_ids = np.asarray(arrays["red_light_ids"]) if "red_light_ids" in arrays else np.zeros(0, "<U1")
+        red_on = np.asarray(arrays["red_light_on"]) if "red_light_on" in arrays else \
+            np.zeros((vals["agent_states"].shape[0] if vals["agent_states"].ndim == 3 else AGENT_FRAMES, 0), bool)
         n = vals["agent_tokens"].shape[0]
         checks = [
             ("ego", vals["ego"].shape == (7,)),
@@ -338,10 +352,14 @@ class PlainScene:
             ("map_poly_layer", vals["map_poly_layer"].shape == (vals["map_poly_offsets"].shape[0] - 1,)),
             ("map_poly_id", vals["map_poly_id"].shape == vals["map_poly_layer"].shape),
             ("centerline", vals["centerline"].ndim == 2 and vals["centerline"].shape[1] == 3),
+            ("red_light_ids", red_ids.ndim == 1 and (red_ids.dtype.kind == "U" or red_ids.size == 0)),
+            ("red_light_on", red_on.ndim == 2 and red_on.shape[1] == red_ids.shape[0]
+             and red_on.dtype.kind in "bui" and (not has_lights or red_on.shape[0] >= 1)),
         ]
         bad = [k for k, ok in checks if not ok]
         if bad:
-            shapes = {k: vals[k].shape for k in bad}
+            vals_all = {**vals, "red_light_ids": red_ids, "red_light_on": red_on}
+            shapes = {k: vals_all[k].shape for k in bad}
             raise ValueError(f"{source}: bad shapes for {shapes}")
         for k in ("ego", "agent_states", "map_poly_xy", "centerline"):
             arr = vals[k]
@@ -365,6 +383,8 @@ class PlainScene:
             map_poly_id=vals["map_poly_id"].astype(str),
             route_lane_ids=vals["route_lane_ids"].astype(str),
             centerline=vals["centerline"].astype(np.float64),
+            red_light_ids=red_ids.astype(str),
+            red_light_on=red_on.astype(bool),
         )
 
     def polygon(self, m: int) -> np.ndarray:
