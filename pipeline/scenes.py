@@ -38,6 +38,7 @@ from pipeline.types import (
     PlainScene,
     Scene,
 )
+from pipeline.types import AGENT_TYPES as AGENT_TYPES_NAVSIM
 
 NS = 1_000_000_000
 
@@ -335,6 +336,121 @@ def cut_scenes(log: LogSegment, cfg: SceneConfig | None = None, split: str = "tr
     return scenes, skipped
 
 
+@dataclass(frozen=True)
+class NavsimSceneSpec:
+    """One NAVSIM scene to cut exactly as NAVSIM defines it (from ``import-navsim``'s sidecar): its token (the scene
+    id), t0, NAVSIM's ego dynamic state, the metric cache's on-route lanes and centerline, and the traffic lights of
+    its 2 Hz keyframes."""
+
+    token: str
+    t0_ns: int
+    ego_dynamic_state: np.ndarray  # (4,) vx, vy, ax, ay (ego frame, rear axle; float32 values, as NAVSIM's EgoStatus)
+    route_lane_ids: tuple[str, ...]
+    centerline: np.ndarray  # (C, 3) map frame
+    keyframe_red_ids: tuple[tuple[str, ...], ...]  # per keyframe t0, t0 + 0.5 s, ...: red on-route lane connectors
+
+    def red_lights(self, map_ids: set[str]) -> dict[str, np.ndarray]:
+        """PlainScene's red-light arrays: every connector red at some keyframe (and in the scene's map), on at 0.1 s
+        frame f when red at keyframe f // 5 (zero-order hold, as NAVSIM v2 holds a status for 0.5 s)."""
+        ids = sorted({i for ks in self.keyframe_red_ids for i in ks if i in map_ids}, key=lambda k: (len(k), k))
+        on = np.zeros((AGENT_FRAMES, len(ids)), bool)
+        for f in range(AGENT_FRAMES):
+            k = min(f // 5, len(self.keyframe_red_ids) - 1)
+            if k >= 0:
+                red = set(self.keyframe_red_ids[k])
+                on[f] = [i in red for i in ids]
+        return {"red_light_ids": np.array(ids, dtype=str) if ids else np.zeros(0, "<U1"), "red_light_on": on}
+
+
+def poly_ids_of(kept: list[tuple[str, str, np.ndarray]]) -> list[str]:
+    """Ids of the LANE_CONNECTOR polygons among ``(layer, id, ring)`` map polygons."""
+    return [pid for layer, pid, _ in kept if layer == "LANE_CONNECTOR"]
+
+
+NAVSIM_KEYFRAMES = 11  # t0 .. t0 + 5 s at 2 Hz: what NAVSIM's metric cache interpolates
+
+
+def _agents_navsim(tab: _LogTables, t0: float, tol_s: float = 1e-3) -> tuple[np.ndarray, np.ndarray]:
+    """Agents at 0 .. 5 s (51 frames) as NAVSIM's metric cache builds its observation (``StateInterpolator``):
+
+    - only the 11 keyframes t0 .. t0 + 5 s count, at the nominal times 0, 0.5, ... s;
+    - per track, centre, heading (unwrapped, then wrapped back) and velocity are interpolated linearly between its
+      first and last keyframe (inclusive); outside them the track is absent;
+    - a track seen at one keyframe only is copied unchanged into every frame [NAVSIM quirk];
+    - box size is the first-seen one; static objects have zero velocity.
+    """
+    N = tab.track_state.shape[1]
+    out = np.zeros((AGENT_FRAMES, N, len(AgentCol)))
+    valid = np.zeros((AGENT_FRAMES, N), bool)
+    ta = tab.ann_t_s
+    i0 = int(np.argmin(np.abs(ta - t0))) if len(ta) else 0
+    if not len(ta) or abs(ta[i0] - t0) > tol_s or N == 0:
+        return out, valid
+    idx = np.arange(i0, min(i0 + NAVSIM_KEYFRAMES, len(ta)))
+    key_t = np.arange(len(idx), dtype=float) * 0.5
+    frame_t = np.arange(AGENT_FRAMES, dtype=float) * LOG_DT_S
+    st, va = tab.track_state[idx], tab.track_valid[idx]
+    static = ~np.isin(tab.track_types, AGENT_TYPES_NAVSIM)
+    for n in np.flatnonzero(va.any(axis=0)):
+        ks = np.flatnonzero(va[:, n])
+        first = st[ks[0], n]
+        if len(ks) == 1:
+            out[:, n] = first
+            valid[:, n] = True
+        else:
+            t = key_t[ks]
+            x = st[ks, n]
+            yaw = np.unwrap(x[:, AgentCol.YAW])
+            live = (frame_t >= t[0]) & (frame_t <= t[-1])
+            ft = frame_t[live]
+            for c in (AgentCol.CX, AgentCol.CY, AgentCol.CZ, AgentCol.VX, AgentCol.VY):
+                out[live, n, c] = np.interp(ft, t, x[:, c])
+            y = np.interp(ft, t, yaw)
+            out[live, n, AgentCol.YAW] = np.arctan2(np.sin(y), np.cos(y))
+            out[live, n, AgentCol.LENGTH] = first[AgentCol.LENGTH]
+            out[live, n, AgentCol.WIDTH] = first[AgentCol.WIDTH]
+            out[live, n, AgentCol.HEIGHT] = first[AgentCol.HEIGHT]
+            valid[live, n] = True
+        if static[n]:
+            out[:, n, AgentCol.VX] = 0.0
+            out[:, n, AgentCol.VY] = 0.0
+    return out, valid
+
+
+def cut_navsim_scenes(log: LogSegment, specs: list[NavsimSceneSpec], cfg: SceneConfig | None = None,
+                      split: str = "train") -> tuple[list[Scene], Counter[str]]:
+    """Exactly NAVSIM's scenes of a log (one per spec, t0 at its initial frame, scene id = its token), plus a counter
+    of skipped scenes by reason. Agents, ego status, on-route lanes and centerline follow NAVSIM's metric cache
+    (:class:`NavsimSceneSpec`, :func:`_agents_navsim`); everything else is cut as :func:`cut_scenes` does."""
+    cfg = cfg or SceneConfig()
+    skipped: Counter[str] = Counter()
+    if len(log.pose_time_ns) < 2:
+        skipped["log_too_short"] += len(specs)
+        return [], skipped
+    tab = _log_tables(log)
+    hist_s = (HISTORY_STEPS - 1) * LOG_DT_S
+    fut_s = (AGENT_FRAMES - 1) * LOG_DT_S
+    map_polys = _map_polygons(log)
+    lane_ids_all = [lane.lane_id for lane in log.map.lanes]
+    scenes: list[Scene] = []
+    for spec in specs:
+        t0 = (spec.t0_ns - int(log.pose_time_ns[0])) / NS
+        if t0 - hist_s < tab.t_s[0] - 1e-6:
+            skipped["no_full_history"] += 1
+            continue
+        if t0 + fut_s > tab.t_s[-1] + 1e-6 or not len(tab.ann_t_s) or tab.ann_t_s[-1] < t0 + fut_s - 1e-6:
+            skipped["no_full_future"] += 1
+            continue
+        cams = [_nearest_image(log, spec.t0_ns + int(round(o * NS)), cfg.camera_tolerance_s) for o in CAMERA_OFFSETS_S]
+        fut_cam = _nearest_image(log, spec.t0_ns + int(round(FUTURE_CAMERA_OFFSET_S * NS)), cfg.camera_tolerance_s)
+        if min(cams) < 0 or fut_cam < 0:
+            skipped["no_camera_frame"] += 1
+            continue
+        scenes.append(_make_scene(log, tab, float(t0), spec.t0_ns, cfg, split, cams, fut_cam, map_polys,
+                                  lane_ids_all, navsim=spec))
+    return scenes, skipped
+
+
 def _map_polygons(log: LogSegment) -> list[tuple[str, str, np.ndarray]]:
     """(layer, id, ring) of every map polygon in label layers; lanes become LANE or LANE_CONNECTOR."""
     out = [(p.layer, p.poly_id, p.xy) for p in log.map.drivable]
@@ -346,7 +462,7 @@ def _map_polygons(log: LogSegment) -> list[tuple[str, str, np.ndarray]]:
 
 def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: SceneConfig, split: str,
                 cams: list[int], fut_cam: int, map_polys: list[tuple[str, str, np.ndarray]],
-                lane_ids_all: list[str]) -> Scene:
+                lane_ids_all: list[str], navsim: NavsimSceneSpec | None = None) -> Scene:
     origin = interp_poses(tab.t_s, tab.poses, np.array([t0]))[0]
     # ego history and future on the 10 Hz grid
     t_hist = t0 + LOG_DT_S * np.arange(-(HISTORY_STEPS - 1), 1)
@@ -357,6 +473,8 @@ def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: Sc
     hist[:, 3:5] = _interp_rows(tab.t_s, tab.vel_ego, t_hist)
     hist[:, 5:7] = _interp_rows(tab.t_s, tab.acc_ego, t_hist)
     yaw_rate0 = float(np.interp(t0, tab.t_s, tab.yaw_rate))
+    if navsim is not None:  # NAVSIM's ego status: the logged dynamic state, not differentiated poses
+        hist[-1, 3:7] = navsim.ego_dynamic_state
     status = np.array([hist[-1, 3], hist[-1, 4], hist[-1, 5], hist[-1, 6], yaw_rate0], np.float32)
     fut10 = to_local_poses(interp_poses(tab.t_s, tab.poses, t_fut), origin)
     step = int(round(FUTURE_DT_S / LOG_DT_S))
@@ -368,7 +486,7 @@ def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: Sc
         cmd = int(log.command[max(k, 0)])
     # agents 0..5 s
     t_ag = t0 + LOG_DT_S * np.arange(AGENT_FRAMES)
-    st, va = _agents_at(tab, t_ag)
+    st, va = _agents_at(tab, t_ag) if navsim is None else _agents_navsim(tab, t0)
     first = np.argmax(va, axis=0)
     any_valid = va.any(axis=0)
     pos_first = st[first, np.arange(st.shape[1]), :2]
@@ -399,8 +517,11 @@ def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: Sc
     offsets = np.concatenate([[0], np.cumsum([len(k[2]) for k in kept])]).astype(np.int64)
     poly_xy = to_local_xy(np.concatenate([k[2] for k in kept], 0), origin) if kept else np.zeros((0, 2))
     # route from the expert's path over the rest of the log (but at least the 4 s future)
-    sel = (tab.t_s >= t0 - 1.0) & (tab.t_s <= t0 + 10.0)
-    route_ids, centerline_w = _route(log, tab, tab.poses[sel], cfg, tab.lane_of_pose[sel].tolist())
+    if navsim is None:
+        sel = (tab.t_s >= t0 - 1.0) & (tab.t_s <= t0 + 10.0)
+        route_ids, centerline_w = _route(log, tab, tab.poses[sel], cfg, tab.lane_of_pose[sel].tolist())
+    else:
+        route_ids, centerline_w = list(navsim.route_lane_ids), navsim.centerline
     centerline = to_local_poses(centerline_w, origin)
     lanes_near = [lane for lane, ok in zip(log.map.lanes, _near(tab.lane_center_bbox, origin[:2], r)) if ok]
     lc_off = np.concatenate([[0], np.cumsum([len(lane.center_xy) for lane in lanes_near])]).astype(np.int64)
@@ -418,9 +539,10 @@ def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: Sc
         map_poly_id=np.array([k[1] for k in kept], dtype=str) if kept else np.zeros(0, "<U1"),
         route_lane_ids=np.array(route_ids, dtype=str) if route_ids else np.zeros(0, "<U1"),
         centerline=centerline,
+        **(navsim.red_lights(set(map(str, poly_ids_of(kept)))) if navsim is not None else {}),
     )
     obs = Observation(
-        scene_id=scene_key(log.log_id, t0_ns),
+        scene_id=scene_key(log.log_id, t0_ns) if navsim is None else navsim.token,
         log_id=log.log_id,
         t0_ns=t0_ns,
         camera_jpegs=tuple(log.image_jpeg[i] for i in cams),

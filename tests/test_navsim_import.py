@@ -226,9 +226,12 @@ def test_stage_resume_and_convert(fx: Path, tmp_path: Path, manifest: dict) -> N
 
     assert main(["convert", str(tmp_path / "out"), "--out", str(tmp_path / "shards")]) == 0
     conv = json.loads((tmp_path / "shards" / "manifest.json").read_text())
-    ids = set(conv["shards"][0]["scene_ids"])
+    # with the sidecar beside the log, convert cuts exactly NAVSIM's scenes, named by their tokens
+    assert conv["shards"][0]["scene_ids"] == [s["token"] for s in man["scenes"]]
+    assert main(["convert", str(tmp_path / "out"), "--out", str(tmp_path / "stride"), "--no-navsim-scenes"]) == 0
+    ids = set(json.loads((tmp_path / "stride" / "manifest.json").read_text())["shards"][0]["scene_ids"])
     for s in man["scenes"]:
-        assert scene_key(LOG, s["t0_ns"]) in ids  # convert already has a scene at every NAVSIM t0
+        assert scene_key(LOG, s["t0_ns"]) in ids  # the stride cut also has a scene at every NAVSIM t0
 
 
 def test_convert_scene_at_navsim_t0_has_the_cached_ego_state(fx: Path, imported) -> None:

@@ -39,6 +39,7 @@ import dataclasses
 import io
 import json
 import os
+import re
 import tarfile
 import warnings
 import zlib
@@ -127,7 +128,11 @@ _NPZ_SPECS: Final[dict[str, tuple[str, tuple[int | None, ...]]]] = {
     "world.map_poly_id": ("U", (None,)),
     "world.route_lane_ids": ("U", (None,)),
     "world.centerline": ("f4", (None, 3)),
+    # optional (NAVSIM scenes): red on-route lane connectors per 0.1 s frame
+    "world.red_light_ids": ("U", (None,)),
+    "world.red_light_on": ("b", (AGENT_FRAMES, None)),
 }
+_OPTIONAL_KEYS: Final[frozenset[str]] = frozenset({"world.red_light_ids", "world.red_light_on"})
 
 
 def _check_array(arr: np.ndarray, name: str, where: str) -> None:
@@ -255,12 +260,17 @@ def encode_scene(scene: Scene) -> list[bytes]:
         },
         "num_agents": int(np.count_nonzero(scene.world.agent_valid.any(0))),
     }
+    if not scene.obs.scene_id.endswith(f"__{scene.obs.t0_ns}"):
+        if TOKEN_ID.match(scene.obs.scene_id) is None:
+            raise ValueError(f"scene id {scene.obs.scene_id!r} is neither <log>__<t0_ns> nor a token "
+                             "(1-64 of A-Z a-z 0-9 _ -)")
+        meta["scene_id_kind"] = "token"
     js = json.dumps(meta, sort_keys=True).encode()
     return [buf, js, scene.obs.camera_jpegs[0], scene.obs.camera_jpegs[1], scene.future_jpeg]
 
 
 _OBS_KEYS: Final[tuple[str, ...]] = ("obs.ego_history", "obs.ego_status", "obs.driving_command")
-_SCENE_KEYS: Final[tuple[str, ...]] = tuple(_NPZ_SPECS)
+_SCENE_KEYS: Final[tuple[str, ...]] = tuple(k for k in _NPZ_SPECS if k not in _OPTIONAL_KEYS)
 
 
 def _load_npz(data: bytes, where: str, keys: Sequence[str]) -> dict[str, np.ndarray]:
@@ -272,15 +282,18 @@ def _load_npz(data: bytes, where: str, keys: Sequence[str]) -> dict[str, np.ndar
             if missing:
                 raise ShardError(f"{where}: npz member lacks arrays {missing}")
             out = {k: z[k] for k in keys}
+            if keys is _SCENE_KEYS:
+                out.update({k: z[k] for k in _OPTIONAL_KEYS if k in z.files})
     except ShardError:
         raise
     except Exception as e:  # noqa: BLE001 - zip, zlib, numpy header or memory errors: report with the location
         raise ShardError(f"{where}: unreadable npz member ({_exc(e)})") from None
-    for k in keys:
+    for k in out:
         _check_array(out[k], k, where)
     return out
 
 
+TOKEN_ID: Final[re.Pattern[str]] = re.compile(r"^[A-Za-z0-9_-]{1,64}$")  # token scene ids (NAVSIM)
 _META_TYPES: Final[dict[str, type | tuple[type, ...]]] = {
     "scene_id": str, "log_id": str, "t0_ns": int, "split": str, "ego": dict, "num_agents": int}
 _EGO_KEYS: Final[tuple[str, ...]] = tuple(f.name for f in dataclasses.fields(EgoSpec))
@@ -303,7 +316,11 @@ def _load_meta(data: bytes, where: str, key: str | None = None) -> dict[str, Any
     if meta["t0_ns"] < 0 or meta["num_agents"] < 0 or not meta["split"] or not meta["log_id"]:
         raise ShardError(f"{where}: json member fields t0_ns {meta['t0_ns']}, num_agents {meta['num_agents']}, "
                          f"split {meta['split']!r}, log_id {meta['log_id']!r} out of range")
-    if not meta["scene_id"].endswith(f"__{meta['t0_ns']}") or (key is not None and meta["scene_id"] != key):
+    if meta.get("scene_id_kind", "log_t0") == "token":  # NAVSIM scenes keep their token as id
+        id_ok = TOKEN_ID.match(meta["scene_id"]) is not None
+    else:
+        id_ok = meta["scene_id"].endswith(f"__{meta['t0_ns']}")
+    if not id_ok or (key is not None and meta["scene_id"] != key):
         raise ShardError(f"{where}: json member field 'scene_id' {meta['scene_id']!r} does not match t0_ns "
                          f"{meta['t0_ns']}" + ("" if key is None else f" and the tar member name {key!r}"))
     ego = meta["ego"]

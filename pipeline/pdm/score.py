@@ -33,7 +33,8 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
         mode: "v1" (NAVSIM v1.1 PDMS) or "v2" (EPDMS without EC).
         reference_poses: optional (R, 3) rear-axle poses of the EP reference in the *scene* frame at
             ``reference_times_s`` (R,) seconds after t0 (the golden ``ref_poses``/``ref_times``); the t0 ego pose is
-            prepended. None: the built-in PDM-Closed-style planner (:mod:`pipeline.pdm.reference`).
+            prepended unless the first time is 0 (NAVSIM's cached PDM-Closed trajectory starts at its own t0
+            pose). None: the built-in PDM-Closed-style planner (:mod:`pipeline.pdm.reference`).
         ego_history: optional (H, 11) v2 history states in the local frame for HC.
         source: name used in error messages.
 
@@ -47,8 +48,11 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
             raise ValueError(f"{source}: reference_times_s must be given with reference_poses, same length")
         rp = np.asarray(reference_poses, np.float64)
         local = np.concatenate([to_local_xy(rp[:, :2], origin), (rp[:, 2] - origin[2])[:, None]], axis=1)
-        poses = np.concatenate([np.zeros((1, 3)), local], axis=0)[None]
-        times = np.concatenate([[0.0], np.asarray(reference_times_s, np.float64)])
+        times = np.asarray(reference_times_s, np.float64)
+        if abs(times[0]) > 1e-6:  # the t0 ego pose starts a reference that has none (NAVSIM's cached one has its own)
+            local = np.concatenate([np.zeros((1, 3)), local], axis=0)
+            times = np.concatenate([[0.0], times])
+        poses = local[None]
         pending = PendingReference("given", resample_poses(poses, times, SIM_TIMES_S), _solve_reference)
     else:
         pending = PendingReference("pdm_closed_style", proposal_poses(ctx), _solve_reference)

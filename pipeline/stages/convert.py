@@ -3,6 +3,11 @@
 Each log is one work unit of the stage runner (:mod:`pipeline.stages.runner`): read and validate it, cut scenes,
 write ``shards/<split>/<log>.tar`` (+ ``.idx.npy``), then the unit's completion record. A rerun redoes exactly the
 units whose log, scene config or split changed, or whose outputs were deleted or altered.
+
+A log with an ``import-navsim`` sidecar beside it (``X.navsim.json`` next to ``X.mcap``; :mod:`pipeline.sources.
+navsim.sidecar`) gives exactly NAVSIM's scenes: one per listed token, t0 at its initial frame, the token as scene id,
+agents, ego status, route and centerline as NAVSIM's metric cache has them (:func:`pipeline.scenes.cut_navsim_scenes`).
+The sidecar is then one of the unit's inputs (a change redoes the log).
 """
 
 from __future__ import annotations
@@ -19,7 +24,8 @@ from dawam_core.console import eprint
 from dawam_core.io import ArtifactError, safe_name
 from dawam_core.manifest import read_manifest
 from pipeline.formats.shard import SHARD_FORMAT_VERSION, write_shard
-from pipeline.scenes import SceneConfig, cut_scenes
+from pipeline.scenes import SceneConfig, cut_navsim_scenes, cut_scenes
+from pipeline.sources.navsim.sidecar import sidecar_path
 from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
 from pipeline.types import LAYOUT_VERSION
 
@@ -35,6 +41,9 @@ class ConvertConfig:
     workers: int = field_help("parallel worker processes (0 = inline)", default=0)
     backend: str = field_help("serial | process | ray", default="")
     force: bool = field_help("redo units that are already complete", default=False)
+    navsim_scenes: bool = field_help(
+        "logs with an import-navsim sidecar (X.navsim.json): cut exactly NAVSIM's scenes with its metric-cache route "
+        "(off: a scene every stride_s, as for any log)", default=True)
 
     def __post_init__(self) -> None:
         for rule in self.splits:
@@ -75,13 +84,21 @@ class _Params:
     split: str
     stem: str
     scenes_cfg: SceneConfig
+    sidecar: Path | None = None
 
 
 def _convert_one(params: _Params, out: Outputs) -> dict[str, Any]:
     from pipeline.log import read_log
 
     log = read_log(params.log_path)
-    scenes, skipped = cut_scenes(log, params.scenes_cfg, split=params.split)
+    if params.sidecar is not None:
+        from pipeline.sources.navsim.sidecar import read_navsim_sidecar
+
+        specs, not_cut = read_navsim_sidecar(params.sidecar)
+        scenes, skipped = cut_navsim_scenes(log, specs, params.scenes_cfg, split=params.split)
+        skipped.update({k: len(v) for k, v in not_cut.items()})
+    else:
+        scenes, skipped = cut_scenes(log, params.scenes_cfg, split=params.split)
     rel = f"shards/{params.split}/{params.stem}.tar"
     shard = out.path(rel)
     write_shard(shard, scenes)
@@ -92,6 +109,7 @@ def _convert_one(params: _Params, out: Outputs) -> dict[str, Any]:
         "split": params.split,
         "log_id": log.log_id,
         "dataset": log.dataset,
+        "scene_cut": "navsim" if params.sidecar is not None else "stride",
         "num_scenes": len(scenes),
         "scene_ids": [s.obs.scene_id for s in scenes],
         "skipped": dict(sorted(skipped.items())),
@@ -134,8 +152,14 @@ def run_convert(inputs: list[str | Path], out_dir: str | Path, cfg: ConvertConfi
             stem = safe_name(p.stem, "log file name")
         except ArtifactError as e:
             raise ValueError(f"{p}: {e}") from None
-        units.append(Unit(name=str(p), record=f"shards/{split}/{stem}.done.json", inputs=(("log", str(p)),),
-                          params=_Params(p, split, stem, cfg.scenes), key_extra={"split": split}))
+        inputs: tuple[tuple[str, str], ...] = (("log", str(p)),)
+        side = sidecar_path(p) if cfg.navsim_scenes else None
+        if side is not None and side.is_file():
+            inputs += (("navsim_sidecar", str(side)),)
+        else:
+            side = None
+        units.append(Unit(name=str(p), record=f"shards/{split}/{stem}.done.json", inputs=inputs,
+                          params=_Params(p, split, stem, cfg.scenes, side), key_extra={"split": split}))
     with stage_output(out_dir, "convert"):
         result = run_stage("convert", out_dir, units, _convert_one, config={"scenes": to_dict(cfg.scenes)},
                            format_version=SHARD_FORMAT_VERSION, workers=cfg.workers, backend=cfg.backend,

@@ -20,7 +20,7 @@ from dawam_core.io import atomic_write_json, safe_name
 from dawam_core.manifest import read_manifest
 from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
 
-NAVSIM_IMPORT_VERSION = 1
+NAVSIM_IMPORT_VERSION = 2  # 2: per-scene metric_cache (route, centerline) in the sidecar
 
 
 @dataclass(frozen=True, kw_only=True)

@@ -36,6 +36,7 @@ importer's, so the log stays a faithful copy of the dataset.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import re
 from collections import Counter
@@ -227,12 +228,34 @@ class NavsimScene:
     t0_ns: int
     num_history_frames: int
     num_future_frames: int
+    metric_cache: dict[str, Any] | None = None  # route_metric_cache(): what NAVSIM's metric cache derives from the map
 
     def to_json(self) -> dict[str, Any]:
-        return {"token": self.token, "log_name": self.log_name, "scene_token": self.scene_token,
-                "frame_idx": self.frame_idx, "first_frame": self.first_frame, "last_frame": self.last_frame,
-                "t0_ns": self.t0_ns, "num_history_frames": self.num_history_frames,
-                "num_future_frames": self.num_future_frames}
+        out = {"token": self.token, "log_name": self.log_name, "scene_token": self.scene_token,
+               "frame_idx": self.frame_idx, "first_frame": self.first_frame, "last_frame": self.last_frame,
+               "t0_ns": self.t0_ns, "num_history_frames": self.num_history_frames,
+               "num_future_frames": self.num_future_frames}
+        if self.metric_cache is not None:
+            out["metric_cache"] = self.metric_cache
+        return out
+
+
+def route_metric_cache(data: Any, frame: Mapping[str, Any], pose: np.ndarray) -> dict[str, Any]:
+    """The scene's route as NAVSIM's metric cache derives it (:func:`~.metric_cache.plan_route`) from the initial
+    frame's ``roadblock_ids`` and rear-axle pose, as a JSON-able record; ``{"error": ...}`` when it cannot be made
+    (``convert`` then skips the scene and counts it)."""
+    from pipeline.sources.navsim.metric_cache import plan_route
+
+    rb = [str(r) for r in (frame.get("roadblock_ids") or ())]
+    try:
+        plan = plan_route(data, pose, rb)
+    except ValueError as e:
+        return {"error": f"frame {frame.get('token')}: route: {e}"}
+    return {"route_roadblock_ids": list(plan.roadblock_ids), "route_lane_ids": list(plan.route_lane_ids),
+            "start_lane_id": plan.start_lane_id, "lane_path": list(plan.lane_path),
+            "speed_limit_mps": plan.speed_limit_mps,
+            "unknown_roadblock_ids": [r for r in rb if r not in data.roadblocks],
+            "centerline": [[float(v) for v in row] for row in plan.centerline]}
 
 
 def navsim_scenes(frames: Sequence[Mapping[str, Any]], flt: SceneFilter) -> list[NavsimScene]:
@@ -558,11 +581,15 @@ def import_openscene_log(
     nmap = load_nuplan_map(maps_root, location, map_version)
     window = (float(ego_xyz[:, 0].min() - map_margin_m), float(ego_xyz[:, 1].min() - map_margin_m),
               float(ego_xyz[:, 0].max() + map_margin_m), float(ego_xyz[:, 1].max() + map_margin_m))
-    map_data = nmap.read(window).to_map_data()
+    map_window = nmap.read(window)
+    map_data = map_window.to_map_data()
 
     log_name = str(frames[0]["log_name"])
     flt = scene_filter or SceneFilter()
-    scenes = tuple(navsim_scenes(frames, flt))
+    scenes = tuple(dataclasses.replace(s, metric_cache=route_metric_cache(
+        map_window, frames[s.frame_idx], np.array([ego_xyz[s.frame_idx, 0], ego_xyz[s.frame_idx, 1],
+                                                   ego_yaw[s.frame_idx]])))
+        for s in navsim_scenes(frames, flt))
     log = LogSegment(
         log_id=log_name, dataset="navsim", pose_time_ns=time_ns, ego_xyz_m=ego_xyz, ego_yaw_rad=ego_yaw,
         agents=agents, map=map_data, command_time_ns=time_ns.copy(), command=command, command_source="route",
