@@ -1,5 +1,7 @@
 """One hand-built scene per PDM rule, with exact expected values; FCL vs an independent SAT."""
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -311,3 +313,33 @@ def test_bad_inputs_give_clear_errors():
     one = PlainScene(**{**one.to_arrays(), "centerline": np.zeros((1, 3))})
     with pytest.raises(ValueError, match="my_scene.npz: 'centerline'"):
         build_context(one, source="my_scene.npz")
+
+
+# ------------------------------------------------------------------------------------------------------------ TLC
+
+
+@pytest.mark.parametrize("red_from_s,v,expected", [(0.0, 10.0, 0.0), (0.0, 2.0, 1.0), (3.0, 10.0, 0.0),
+                                                  (None, 10.0, 1.0)])
+def test_traffic_light_compliance_v2(red_from_s, v, expected):
+    """TLC (v2): the ego box meets an on-route lane connector at a step where its light is red (every step 0..40
+    counts, so a light that turns red while the ego is inside fails too); too slow to reach it, or no red light,
+    passes."""
+    polys = road() + [("LANE_CONNECTOR", "lc_red", rect(25.0, -1.75, 35.0, 1.75))]
+    scene = make_scene(polys=polys, route=("lane_r", "lane_l", "lc_red"), ego_v=v)
+    on = np.zeros((51, 1), bool)
+    if red_from_s is not None:
+        on[int(round(red_from_s * 10)):] = True
+    scene = dataclasses.replace(scene, red_light_ids=np.array(["lc_red"]), red_light_on=on)
+    _, lab = run(scene, straight(v), mode="v2", ref_v=v)
+    assert lab.tlc[0] == expected
+    if expected == 0.0:
+        assert lab.pdms[0] == 0.0  # TLC is a multiplier
+    _, lab1 = run(scene, straight(v), mode="v1", ref_v=v)
+    assert np.isnan(lab1.tlc[0])  # v1 has no TLC
+
+
+def test_red_light_ids_must_name_a_lane_connector():
+    scene = make_scene()
+    scene = dataclasses.replace(scene, red_light_ids=np.array(["nope"]), red_light_on=np.ones((51, 1), bool))
+    with pytest.raises(ValueError, match="'red_light_ids' \\['nope'\\] name no LANE_CONNECTOR polygon"):
+        build_context(scene, mode="v2")

@@ -82,6 +82,8 @@ class SceneContext:
         reference: the EP reference (a property: None only while the context is being built); it is computed
             on first use, from ``pending_reference``.
         ego_history: optional (H, 11) history states for v2 HC (None: HC = 1, as NAVSIM without history).
+        red_light_rings: local-frame rings of the scene's red on-route lane connectors (v2 TLC).
+        red_light_on: (41, L) bool, connector l is red at step t.
     """
 
     mode: Mode
@@ -101,6 +103,8 @@ class SceneContext:
     world_from_local: np.ndarray
     pending_reference: PendingReference | None = None
     ego_history: np.ndarray | None = None
+    red_light_rings: tuple[np.ndarray, ...] = ()
+    red_light_on: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros((V2_FRAMES, 0), bool))
 
     @property
     def reference(self) -> ReferenceInfo | None:
@@ -236,12 +240,31 @@ def prepare_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = 
                 valid[:, a0[hit]] = False
                 tracks = dataclasses.replace(tracks, valid=valid)
 
+    red_rings, red_on = _red_lights(scene, origin, source)
     ctx = SceneContext(mode=mode, ego=ego, init_state=init, tracks=tracks, agent_tokens=scene.agent_tokens,
                        polys=polys, poly_layer=layers_a, poly_id=ids_a, grid=grid,
                        drivable=np.isin(layers_a, DRIVABLE_LAYERS), lanes=lanes, route_lanes=route,
                        intersections=layers_a == "INTERSECTION", centerline=centerline, world_from_local=origin,
-                       ego_history=ego_history)
+                       ego_history=ego_history, red_light_rings=red_rings, red_light_on=red_on)
     return ctx
+
+
+def _red_lights(scene: PlainScene, origin: np.ndarray, source: str) -> tuple[tuple[np.ndarray, ...], np.ndarray]:
+    """The rings (local frame) of the scene's red-light lane connectors and their (41, L) red flags; each id must
+    name a LANE_CONNECTOR polygon of the scene."""
+    ids = scene.red_light_ids.astype(str)
+    on = scene.red_light_on
+    if not ids.size:
+        return (), np.zeros((V2_FRAMES, 0), bool)
+    if on.shape[0] < V2_FRAMES:
+        raise ValueError(f"{source}: 'red_light_on' has {on.shape[0]} frames; need >= 41 (0..4 s)")
+    conn = {str(i): m for m, (i, layer) in enumerate(zip(scene.map_poly_id, scene.map_poly_layer))
+            if layer == "LANE_CONNECTOR"}
+    missing = [str(i) for i in ids if i not in conn]
+    if missing:
+        raise ValueError(f"{source}: 'red_light_ids' {missing[:5]} name no LANE_CONNECTOR polygon of the scene")
+    rings = tuple(to_local_xy(scene.polygon(conn[i]), origin) for i in ids)
+    return rings, on[:V2_FRAMES].astype(bool)
 
 
 __all__ = ["SceneContext", "ReferenceInfo", "PendingReference", "prepare_context", "Mode"]

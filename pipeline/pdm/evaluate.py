@@ -12,7 +12,7 @@ import numpy as np
 
 from pipeline.pdm.collision import FclNarrowphase, no_at_fault_collision, time_to_collision
 from pipeline.pdm.context import SceneContext
-from pipeline.pdm.geometry import FL, FR, RL, RR, EgoBoxes
+from pipeline.pdm.geometry import FL, FR, RL, RR, EgoBoxes, boxes_intersect_polygon
 from pipeline.pdm.metrics import (
     comfort,
     driving_direction,
@@ -155,11 +155,26 @@ def evaluate_states(ctx: SceneContext, states: np.ndarray, timings: dict | None 
     if not v2:
         out["multiplier"] = col.nc * dac
     else:
-        out["tlc"] = np.ones(kk)  # no traffic-light data in plain scenes: nothing can be run (documented)
+        out["tlc"] = traffic_light_compliance(ctx, boxes)
         out["lk"], out["hc"] = lk, hc
         out["multiplier"] = col.nc * dac * ddc * out["tlc"]
     timings["metrics"] = timings.get("metrics", 0.0) + (time.perf_counter() - t3)
     return out
+
+
+def traffic_light_compliance(ctx: SceneContext, boxes: EgoBoxes) -> np.ndarray:
+    """(K,) TLC (v2): 0 when at some step 0..40 the ego box intersects the polygon of a lane connector that is red at
+    that step (NAVSIM's red-light pseudo-objects: whole on-route connector polygons; no speed or stop-line logic)."""
+    kk, ss = boxes.cx.shape
+    tlc = np.ones(kk)
+    for ring, on in zip(ctx.red_light_rings, ctx.red_light_on.T):
+        steps = np.flatnonzero(on[:ss])
+        if not steps.size:
+            continue
+        k, t = np.nonzero(np.ones((kk, steps.size), bool))
+        hit = boxes_intersect_polygon(boxes.corners_at(k, steps[t]), ring)
+        tlc[np.unique(k[hit])] = 0.0
+    return tlc
 
 
 def aggregate(ctx: SceneContext, ev: dict, masked_ref: float) -> dict:

@@ -525,3 +525,37 @@ def _segments_intersect(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarr
     special = ((o1 == 0) & on_seg(a, b, c)) | ((o2 == 0) & on_seg(a, b, d)) | ((o3 == 0) & on_seg(c, d, a)) | (
         (o4 == 0) & on_seg(c, d, b))
     return general | special
+
+
+def boxes_intersect_polygon(corners_xy: np.ndarray, ring_xy: np.ndarray) -> np.ndarray:
+    """(B,) bool: the boxes (B, 4, 2) (corners in order around the box) intersect the polygon ring (V, 2) (open):
+    a corner inside the polygon, a polygon vertex inside a box, or an edge of one crossing an edge of the other.
+    Boxes whose bounding box misses the polygon's are rejected first."""
+    b = corners_xy.shape[0]
+    out = np.zeros(b, bool)
+    lo, hi = ring_xy.min(0), ring_xy.max(0)
+    cand = np.flatnonzero((corners_xy[..., 0].max(1) >= lo[0]) & (corners_xy[..., 0].min(1) <= hi[0])
+                          & (corners_xy[..., 1].max(1) >= lo[1]) & (corners_xy[..., 1].min(1) <= hi[1]))
+    if not cand.size:
+        return out
+    c = corners_xy[cand]
+    hit = points_in_polygon(c.reshape(-1, 2), ring_xy).reshape(-1, 4).any(axis=1)
+    rest = np.flatnonzero(~hit)
+    if rest.size:  # a polygon vertex inside the box: its coordinates along the box's two edge directions
+        cr = c[rest]
+        o, u, v = cr[:, 1], cr[:, 0] - cr[:, 1], cr[:, 2] - cr[:, 1]  # origin RL-ish corner, two edge vectors
+        d = ring_xy[None] - o[:, None]
+        pu = (d * u[:, None]).sum(-1) / (u * u).sum(-1)[:, None]
+        pv = (d * v[:, None]).sum(-1) / (v * v).sum(-1)[:, None]
+        inside = ((pu >= 0) & (pu <= 1) & (pv >= 0) & (pv <= 1)).any(axis=1)
+        hit[rest[inside]] = True
+        rest = rest[~inside]
+    b0, b1 = ring_xy, np.roll(ring_xy, -1, axis=0)  # (V, 2) polygon edges
+    for r0 in range(0, rest.size, 1024):  # edges crossing, in chunks: (R, 4, V, 2) temporaries stay small
+        r = rest[r0:r0 + 1024]
+        a0 = c[r][:, :, None]
+        a1 = np.roll(c[r], -1, axis=1)[:, :, None]
+        args = np.broadcast_arrays(a0, a1, b0[None, None], b1[None, None])
+        hit[r[_segments_intersect(*args).any(axis=(1, 2))]] = True
+    out[cand] = hit
+    return out
