@@ -168,7 +168,11 @@ class AgentFrames:
 
 @dataclass(frozen=True)
 class Lane:
-    """One lane segment; polylines are (n, 2) float64 in the map frame, ordered along the driving direction."""
+    """One lane segment; polylines are (n, 2) float64 in the map frame, ordered along the driving direction.
+
+    ``left_z_m``, ``right_z_m``, ``center_z_m``: heights (map frame, m) of the points of each polyline, (n,) like its
+    xy; empty = unknown (then viewers draw the map at the ego's height). Either all three are given or none.
+    """
 
     lane_id: str
     left_xy: np.ndarray
@@ -182,6 +186,13 @@ class Lane:
     lane_type: str = "VEHICLE"
     left_mark: str = ""
     right_mark: str = ""
+    left_z_m: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    right_z_m: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+    center_z_m: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
+
+    @property
+    def has_z(self) -> bool:
+        return bool(len(self.left_z_m) or len(self.right_z_m) or len(self.center_z_m))
 
     def polygon_xy(self) -> np.ndarray:
         """Lane polygon ring (open): left boundary forward, right boundary backward."""
@@ -190,16 +201,19 @@ class Lane:
 
 @dataclass(frozen=True)
 class MapPolygon:
-    """A polygon ring (open: the closing vertex is implied), (n, 2) float64 in the map frame."""
+    """A polygon ring (open: the closing vertex is implied), (n, 2) float64 in the map frame; ``z_m`` the (n,) vertex
+    heights (map frame, m), empty = unknown."""
 
     poly_id: str
     xy: np.ndarray
     layer: str = "ROADBLOCK"  # ROADBLOCK | INTERSECTION | CARPARK_AREA | CROSSWALK
+    z_m: np.ndarray = field(default_factory=lambda: np.zeros(0, np.float64))
 
 
 @dataclass(frozen=True)
 class MapData:
-    """Vector map of a log. ``drivable`` holds ROADBLOCK/INTERSECTION/CARPARK_AREA polygons."""
+    """Vector map of a log. ``drivable`` holds ROADBLOCK/INTERSECTION/CARPARK_AREA polygons. Heights are optional per
+    element (:attr:`Lane.left_z_m`, :attr:`MapPolygon.z_m`); planning and labels use x, y only."""
 
     drivable: tuple[MapPolygon, ...] = ()
     lanes: tuple[Lane, ...] = ()
@@ -292,6 +306,8 @@ class PlainScene:
         red_light_ids: (L,) str ids of on-route lane connectors (``map_poly_id`` of LANE_CONNECTOR polygons) that
             have a traffic light; empty when the source has no traffic-light states (optional key).
         red_light_on: (F, L) bool, the light is red at 0.1 s frame f (zero-order hold of the source's states).
+        speed_limit_mps: () float, the speed limit of the ego's starting lane (NaN = unknown: PDM-Closed's reference
+            then uses its fallback speed; optional key).
     """
 
     ego: np.ndarray
@@ -307,6 +323,7 @@ class PlainScene:
     centerline: np.ndarray
     red_light_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, "<U1"))
     red_light_on: np.ndarray = field(default_factory=lambda: np.zeros((AGENT_FRAMES, 0), bool))
+    speed_limit_mps: np.ndarray = field(default_factory=lambda: np.array(np.nan))
 
     KEYS: tuple[str, ...] = (
         "ego",
@@ -321,13 +338,15 @@ class PlainScene:
         "route_lane_ids",
         "centerline",
     )
-    OPTIONAL_KEYS: tuple[str, ...] = ("red_light_ids", "red_light_on")
+    OPTIONAL_KEYS: tuple[str, ...] = ("red_light_ids", "red_light_on", "speed_limit_mps")
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The required keys, plus the optional ones when they hold anything."""
         out = {k: getattr(self, k) for k in self.KEYS}
         if len(self.red_light_ids):
-            out.update({k: getattr(self, k) for k in self.OPTIONAL_KEYS})
+            out.update(red_light_ids=self.red_light_ids, red_light_on=self.red_light_on)
+        if np.isfinite(self.speed_limit_mps):
+            out["speed_limit_mps"] = np.asarray(self.speed_limit_mps, np.float64)
         return out
 
     @classmethod
@@ -341,6 +360,7 @@ class PlainScene:
         red_ids = np.asarray(arrays["red_light_ids"]) if "red_light_ids" in arrays else np.zeros(0, "<U1")
         red_on = np.asarray(arrays["red_light_on"]) if "red_light_on" in arrays else \
             np.zeros((vals["agent_states"].shape[0] if vals["agent_states"].ndim == 3 else AGENT_FRAMES, 0), bool)
+        limit = np.asarray(arrays["speed_limit_mps"], np.float64) if "speed_limit_mps" in arrays else np.array(np.nan)
         n = vals["agent_tokens"].shape[0]
         checks = [
             ("ego", vals["ego"].shape == (7,)),
@@ -355,10 +375,11 @@ class PlainScene:
             ("red_light_ids", red_ids.ndim == 1 and (red_ids.dtype.kind == "U" or red_ids.size == 0)),
             ("red_light_on", red_on.ndim == 2 and red_on.shape[1] == red_ids.shape[0]
              and red_on.dtype.kind in "bui" and (not has_lights or red_on.shape[0] >= 1)),
+            ("speed_limit_mps", limit.shape == () and (np.isnan(limit) or 0 < limit < 100)),
         ]
         bad = [k for k, ok in checks if not ok]
         if bad:
-            vals_all = {**vals, "red_light_ids": red_ids, "red_light_on": red_on}
+            vals_all = {**vals, "red_light_ids": red_ids, "red_light_on": red_on, "speed_limit_mps": limit}
             shapes = {k: vals_all[k].shape for k in bad}
             raise ValueError(f"{source}: bad shapes for {shapes}")
         for k in ("ego", "agent_states", "map_poly_xy", "centerline"):
@@ -385,6 +406,7 @@ class PlainScene:
             centerline=vals["centerline"].astype(np.float64),
             red_light_ids=red_ids.astype(str),
             red_light_on=red_on.astype(bool),
+            speed_limit_mps=limit,
         )
 
     def polygon(self, m: int) -> np.ndarray:

@@ -268,6 +268,8 @@ def test_missing_pyarrow_gives_install_hint(synth_log, monkeypatch):
     ("no_map", r"map: expected exactly one log_map_archive_\*\.json"),
     ("bad_map", r"lane_segments\[11\]\.left_lane_boundary: polyline has 1 < 2 points"),
     ("map_key", r"missing dict 'pedestrian_crossings'"),
+    ("partial_z", r"lane_segments\[11\]\.left_lane_boundary: 2 of 3 points have a z \(all or none\)"),
+    ("nan_z", r"drivable_areas\[7\]\.area_boundary: NaN/inf z at point 1"),
 ])
 def test_validation_errors_name_file_and_field(synth_log, case, pattern):
     d, truth = synth_log
@@ -313,6 +315,14 @@ def test_validation_errors_name_file_and_field(synth_log, case, pattern):
         m = json.loads(map_file.read_text())
         del m["pedestrian_crossings"]
         map_file.write_text(json.dumps(m))
+    elif case == "partial_z":
+        m = json.loads(map_file.read_text())
+        del m["lane_segments"]["11"]["left_lane_boundary"][1]["z"]
+        map_file.write_text(json.dumps(m))
+    elif case == "nan_z":
+        m = json.loads(map_file.read_text())
+        m["drivable_areas"]["7"]["area_boundary"][1]["z"] = float("nan")
+        map_file.write_text(json.dumps(m))  # Python's json writes NaN, and reads it back
     with pytest.raises(Av2ImportError, match=pattern), warnings.catch_warnings():
         warnings.simplefilter("ignore", Av2CategoryWarning)
         import_av2_log(d, render_camera=False)
@@ -587,3 +597,14 @@ def test_real_log_mcap_round_trip(tmp_path):
     cw = {p.poly_id: p.xy for p in log.map.crosswalks}
     for p in back.map.crosswalks:
         np.testing.assert_allclose(p.xy, cw[p.poly_id], atol=1e-5)
+    # map heights survive the log: equal to the source JSON's z (docs/av2.md)
+    src = json.loads(next((_real_log_dir(REAL_LOGS[1]) / "map").glob("log_map_archive_*.json")).read_text())
+    for ln in back.map.lanes:
+        rec = src["lane_segments"][ln.lane_id]
+        np.testing.assert_array_equal(ln.left_z_m, [q["z"] for q in rec["left_lane_boundary"]])
+        np.testing.assert_array_equal(ln.right_z_m, [q["z"] for q in rec["right_lane_boundary"]])
+        np.testing.assert_array_equal(ln.center_z_m, lanes_a[ln.lane_id].center_z_m)
+    cw_z = {p.poly_id: p.z_m for p in log.map.crosswalks}
+    da_z = {p.poly_id: p.z_m for p in log.map.drivable}
+    assert all(np.array_equal(p.z_m, cw_z[p.poly_id]) and len(p.z_m) == len(p.xy) for p in back.map.crosswalks)
+    assert all(np.array_equal(p.z_m, da_z[p.poly_id]) and len(p.z_m) == len(p.xy) for p in back.map.drivable)

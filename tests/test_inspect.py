@@ -114,7 +114,8 @@ def test_inspect_mcap(mined, tmp_path):
         counts = {summary.channels[k].topic: v for k, v in summary.statistics.channel_message_counts.items()}
     assert {"/planning/expert", "/planning/negatives", "/markers/annotations", "/map/drivable_area", "/map/lanes",
             "/tf"} <= topics
-    assert counts["/markers/annotations"] == 51 and counts["/tf"] == 41
+    # /tf: 1.5 s of history (the input camera frames), the expert's 4 s, then extrapolated to the last agent frame
+    assert counts["/markers/annotations"] == 51 and counts["/tf"] == 16 + 40 + 10 and counts["/markers/ego"] == 1
     from mcap_protobuf.decoder import DecoderFactory
 
     with open(out["files"][0], "rb") as f:

@@ -6,11 +6,14 @@ in short:
 * ``/tf`` (foxglove.FrameTransform): ``map → base_link`` ego pose at every pose time; ``/tf_static`` carries the
   camera extrinsic ``base_link → cam_front`` once (the reader accepts it on either topic).
 * ``/markers/annotations`` (foxglove.SceneUpdate): complete-state agent snapshots, one cube per entity.
-* ``/map/drivable_area``, ``/map/lanes``, ``/map/crosswalks`` (foxglove.SceneUpdate): the vector map, once at t0.
+* ``/map/drivable_area``, ``/map/lanes``, ``/map/crosswalks`` (foxglove.SceneUpdate): the vector map, once at t0,
+  at the source's heights where it has them (read back), else at the nearest ego pose's height (display only);
+  drivable areas also as filled triangles.
 * ``/cam_front/image_rect_compressed`` (foxglove.CompressedImage, JPEG) and ``/cam_front/camera_info``
   (foxglove.CameraCalibration).
 * ``/planning/driving_command``: custom JSON-schema ``dawam.DrivingCommand``.
-* ``/odom`` (foxglove.Odometry): written for Foxglove users; the reader ignores its content.
+* ``/odom`` (foxglove.Odometry) and ``/markers/ego`` (the ego's box, frame-locked to ``base_link``): written for
+  Foxglove users; the reader checks only their schema names.
 * metadata record ``dawam.log_info``.
 
 :func:`~pipeline.log.write.write_log` writes protobuf messages in zstd chunks, atomically and
@@ -25,8 +28,8 @@ Positions, box sizes, polygons and velocities are float64 and round-trip bit-exa
 from __future__ import annotations
 
 from pipeline.log.layout import LOG_INFO_NAME
-from pipeline.log.read import read_log
+from pipeline.log.read import read_log, read_log_camera
 from pipeline.log.validate import LogProblem, LogValidationError
 from pipeline.log.write import write_log
 
-__all__ = ["LOG_INFO_NAME", "LogProblem", "LogValidationError", "read_log", "write_log"]
+__all__ = ["LOG_INFO_NAME", "LogProblem", "LogValidationError", "read_log", "read_log_camera", "write_log"]

@@ -48,6 +48,7 @@ TOPIC_TF: Final[str] = "/tf"
 TOPIC_TF_STATIC: Final[str] = "/tf_static"
 TOPIC_ODOM: Final[str] = "/odom"
 TOPIC_ANNOTATIONS: Final[str] = "/markers/annotations"
+TOPIC_EGO_MARKER: Final[str] = "/markers/ego"
 TOPIC_DRIVABLE: Final[str] = "/map/drivable_area"
 TOPIC_LANES: Final[str] = "/map/lanes"
 TOPIC_CROSSWALKS: Final[str] = "/map/crosswalks"
@@ -63,6 +64,7 @@ TOPIC_SCHEMAS: Final[dict[str, tuple[str, ...]]] = {
     TOPIC_TF_STATIC: ("foxglove.FrameTransform", "foxglove.FrameTransforms"),
     TOPIC_ODOM: ("foxglove.Odometry",),
     TOPIC_ANNOTATIONS: ("foxglove.SceneUpdate",),
+    TOPIC_EGO_MARKER: ("foxglove.SceneUpdate",),
     TOPIC_DRIVABLE: ("foxglove.SceneUpdate",),
     TOPIC_LANES: ("foxglove.SceneUpdate",),
     TOPIC_CROSSWALKS: ("foxglove.SceneUpdate",),
@@ -75,7 +77,14 @@ TOPIC_SCHEMAS: Final[dict[str, tuple[str, ...]]] = {
 }
 REQUIRED_TOPICS: Final[tuple[str, ...]] = (TOPIC_TF, TOPIC_ANNOTATIONS, TOPIC_DRIVABLE, TOPIC_LANES, TOPIC_COMMAND)
 # Topics whose content the reader does not decode (only the schema name is checked).
-UNDECODED_TOPICS: Final[frozenset[str]] = frozenset({TOPIC_ODOM, "/planning/route", "/gps", "/drivable_area"})
+UNDECODED_TOPICS: Final[frozenset[str]] = frozenset({TOPIC_ODOM, TOPIC_EGO_MARKER, "/planning/route", "/gps",
+                                                      "/drivable_area"})
+
+# Map entity metadata ``z``: where the heights of its points come from. ``map`` = the source's heights (read back
+# into the map types); ``ego`` = the nearest ego pose's height, for display only (read back as unknown).
+Z_KEY: Final[str] = "z"
+Z_FROM_MAP: Final[str] = "map"
+Z_FROM_EGO: Final[str] = "ego"
 
 # Protobuf classes by schema name, for the json decoder (json-encoded logs carry no descriptors).
 _PB_CLASSES: Final[dict[str, type]] = {
@@ -119,7 +128,10 @@ CATEGORY_RGBA: Final[dict[str, tuple[float, float, float, float]]] = {
 DRIVABLE_RGBA: Final = (0.3, 0.8, 0.3, 1.0)
 LANE_RGBA: Final = ((0.9, 0.9, 0.9, 1.0), (0.9, 0.9, 0.9, 1.0), (1.0, 0.85, 0.2, 0.7))  # left, right, centre
 CROSSWALK_RGBA: Final = (1.0, 1.0, 1.0, 1.0)
+DRIVABLE_FILL_RGBA: Final = (0.3, 0.8, 0.3, 0.25)
+EGO_RGBA: Final = (0.1, 0.9, 0.9, 0.6)
 LINE_THICKNESS_M: Final[float] = 0.15
+FILL_BELOW_M: Final[float] = 0.03  # the drivable fill sits this far under its outline so lines draw on top of it
 
 
 

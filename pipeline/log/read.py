@@ -23,6 +23,9 @@ Nothing read from the file is trusted. Besides the rules of ``docs/log_format.md
   1e9)``), else it is a problem at that message. The reader uses ``log_time``; a differing header stamp means the
   producer and the reader disagree about when the data was valid, so it is an error, not a warning. An unset
   timestamp is not checked (``/odom`` is not decoded, so not checked either).
+* **Map heights only where the file says so.** A map entity's point z are returned (``Lane.*_z_m``,
+  ``MapPolygon.z_m``) only under metadata ``z=map`` (then checked finite and bounded); ``z=ego`` or no key marks
+  display heights (the writer's nearest-ego-pose fill), returned as unknown.
 * **What it returns is writable.** Ids are non-empty and unique after their ``da/``, ``lane/``, ``cw/`` prefix is
   removed, lane ids contain no comma, and the assembled :class:`~pipeline.types.LogSegment` passes
   :func:`~pipeline.log.validate.check_log` (the writer's own checks): the reader never returns a log that
@@ -76,6 +79,9 @@ from pipeline.log.layout import (
     TOPIC_TF,
     TOPIC_TF_STATIC,
     UNDECODED_TOPICS,
+    Z_FROM_EGO,
+    Z_FROM_MAP,
+    Z_KEY,
     JsonDecoderFactory,
 )
 from pipeline.log.validate import LogValidationError, Problems, check_log
@@ -210,6 +216,26 @@ def _points_xy(line: Any) -> np.ndarray:
     return np.array([(p.x, p.y) for p in pts], np.float64).reshape(len(pts), 2)
 
 
+def _z_source(problems: Problems, topic: str, t: int, ent: Any) -> bool:
+    """True when the entity's point heights are the map's own (metadata ``z=map``); ``ego`` or no key (display
+    heights) reads as unknown. Other values are a problem."""
+    src = _meta(ent).get(Z_KEY, Z_FROM_EGO)
+    if src not in (Z_FROM_MAP, Z_FROM_EGO):
+        problems.add(topic, t, f"entity {ent.id!r}: metadata {Z_KEY}={src!r} must be {Z_FROM_MAP!r} or "
+                               f"{Z_FROM_EGO!r}")
+    return src == Z_FROM_MAP
+
+
+def _points_z(problems: Problems, topic: str, t: int, what: str, line: Any) -> np.ndarray:
+    """(n,) map heights of a line's points (one per point, like its x, y), checked finite and bounded."""
+    z = np.array([p.z for p in line.points], np.float64)
+    if not np.all(np.isfinite(z)):
+        problems.add(topic, t, f"{what} has NaN/inf heights (z) although metadata {Z_KEY}={Z_FROM_MAP!r}")
+    elif _beyond(z[:, None], MAX_COORD_M).any():
+        problems.add(topic, t, f"{what} has heights beyond the sane bound |z| <= {MAX_COORD_M:g} m")
+    return z
+
+
 def _check_line_pose(problems: Problems, topic: str, t: int, ent_id: str, line: Any) -> None:
     if line.HasField("pose"):
         p, o = line.pose.position, line.pose.orientation
@@ -241,7 +267,9 @@ def _read_polygons(problems: Problems, topic: str, msg: _Msg, prefix: str, defau
         layer = _meta(ent).get("layer", default_layer)
         if layer not in allowed_layers:
             problems.add(topic, t, f"polygon {ent.id!r} has layer {layer!r}, expected one of {list(allowed_layers)}")
-        out.append(MapPolygon(poly_id=pid, xy=xy, layer=layer))
+        z = _points_z(problems, topic, t, f"polygon {ent.id!r}", ent.lines[0]) \
+            if _z_source(problems, topic, t, ent) else np.zeros(0)
+        out.append(MapPolygon(poly_id=pid, xy=xy, layer=layer, z_m=z))
     return tuple(out)
 
 
@@ -258,7 +286,8 @@ def _read_lanes(problems: Problems, msg: _Msg) -> tuple[Lane, ...]:
         if len(ent.lines) < 3:
             problems.add(topic, t, f"lane {ent.id!r} has {len(ent.lines)} lines (needs [left, right, centerline])")
             continue
-        lines = []
+        lines, heights = [], []
+        with_z = _z_source(problems, topic, t, ent)
         for name, line in zip(("left", "right", "centerline"), ent.lines[:3]):
             _check_line_pose(problems, topic, t, ent.id, line)
             xy = _points_xy(line)
@@ -270,6 +299,8 @@ def _read_lanes(problems: Problems, msg: _Msg) -> tuple[Lane, ...]:
                 problems.add(topic, t, f"lane {ent.id!r} {name} has points beyond the sane bound |x|, |y| <= "
                                        f"{MAX_COORD_M:g} m")
             lines.append(xy)
+            heights.append(_points_z(problems, topic, t, f"lane {ent.id!r} {name}", line) if with_z
+                           else np.zeros(0))
         md = _meta(ent)
 
         def ids(key: str) -> tuple[str, ...]:
@@ -283,6 +314,7 @@ def _read_lanes(problems: Problems, msg: _Msg) -> tuple[Lane, ...]:
             left_neighbor=md.get("left_neighbor", ""), right_neighbor=md.get("right_neighbor", ""),
             lane_type=md.get("lane_type", "VEHICLE"), left_mark=md.get("left_mark", ""),
             right_mark=md.get("right_mark", ""),
+            left_z_m=heights[0], right_z_m=heights[1], center_z_m=heights[2],
         ))
     return tuple(out)
 
@@ -725,3 +757,48 @@ def _read_camera(problems: Problems, by_topic: dict[str, list[_Msg]],
                      frame_id=c.frame_id or "cam_front")
     return cam, img_time, jpegs
 
+
+
+def read_log_camera(path: str | Path) -> tuple[str, CameraInfo | None]:
+    """``(log_id, camera)`` of a layout-v1 log, decoding only the metadata and the camera topics: for exports that
+    need a log's calibration without its poses, agents and images (``inspect``). The file's CRCs, the schema names
+    and the calibration are checked as :func:`read_log` checks them.
+
+    Raises:
+        LogValidationError: a damaged file, a missing ``dawam.log_info`` or ``log_id``, or a bad calibration.
+    """
+    path = Path(path)
+    problems = Problems(str(path))
+    raw = path.read_bytes()
+    by_topic: dict[str, list[_Msg]] = {}
+    extrinsic: dict[str, tuple[int, tuple[float, ...]]] = {}
+    infos: list[dict[str, str]] = []
+    topics = (TOPIC_TF_STATIC, TOPIC_TF, TOPIC_CAMERA_INFO)
+    try:
+        _check_file_crcs(raw)
+        reader = make_reader(io.BytesIO(raw), validate_crcs=True,
+                             decoder_factories=[ProtobufDecoderFactory(), JsonDecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages(topics=list(topics),
+                                                                             log_time_order=False):
+            name = schema.name if schema is not None else "<none>"
+            if name not in TOPIC_SCHEMAS[channel.topic]:
+                problems.add(channel.topic, message.log_time, f"unknown schema {name!r} (expected "
+                                                              f"{' or '.join(TOPIC_SCHEMAS[channel.topic])})")
+            elif channel.topic == TOPIC_CAMERA_INFO:
+                by_topic.setdefault(TOPIC_CAMERA_INFO, []).append(_Msg(message.log_time, decoded))
+            else:
+                for tf in _transforms(decoded):
+                    if tf.parent_frame_id == EGO_FRAME and tf.child_frame_id not in extrinsic:
+                        tr, ro = tf.translation, tf.rotation
+                        extrinsic[tf.child_frame_id] = (message.log_time, (tr.x, tr.y, tr.z, ro.x, ro.y, ro.z, ro.w))
+        infos = [dict(m.metadata) for m in reader.iter_metadata() if m.name == LOG_INFO_NAME]
+    except Exception as exc:  # noqa: BLE001 - mcap, decoder, zstd/lz4 errors on bad bytes: one problem, the reason
+        problems.add("(file structure)", None, f"cannot read the camera of this MCAP file: {type(exc).__name__}: "
+                                               f"{exc}")
+        problems.raise_if_any()
+    log_id = infos[0].get("log_id", "") if infos else ""
+    if not log_id:
+        problems.add(METADATA_TOPIC, None, f"missing metadata record {LOG_INFO_NAME!r} or its log_id")
+    camera, _, _ = _read_camera(problems, by_topic, extrinsic, np.zeros(0, np.int64), check_images=False)
+    problems.raise_if_any()
+    return log_id, camera

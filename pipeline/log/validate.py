@@ -86,6 +86,17 @@ class Problems:
 
 
 
+def _check_z(bad: list[str], name: str, z_m: Any, n: int, required: bool = False) -> None:
+    """Optional per-vertex heights: empty (unknown), or (n,) finite values within the coordinate bound."""
+    z = np.asarray(z_m)
+    if z.size == 0 and not required:
+        return
+    if z.shape != (n,) or not np.issubdtype(z.dtype, np.number) or not np.all(np.isfinite(z)):
+        bad.append(f"{name} must be empty or {n} finite heights (one per point), got shape {z.shape}")
+    elif np.any(np.abs(z) > MAX_COORD_M):
+        bad.append(f"{name} has heights beyond {MAX_COORD_M:g} m")
+
+
 def check_log(log: LogSegment) -> list[str]:
     """Problems that would make ``log`` an invalid layout-v1 file (empty when fine)."""
     bad: list[str] = []
@@ -150,6 +161,8 @@ def check_log(log: LogSegment) -> list[str]:
                 bad.append(f"{kind} polygon {p.poly_id!r} needs >= 3 finite (x, y) vertices, got {xy.shape}")
             elif np.any(np.abs(xy) > MAX_COORD_M):
                 bad.append(f"{kind} polygon {p.poly_id!r} has vertices beyond {MAX_COORD_M:g} m")
+            else:
+                _check_z(bad, f"{kind} polygon {p.poly_id!r} z_m", p.z_m, xy.shape[0])
             if not p.poly_id:
                 bad.append(f"empty {kind} polygon id")
         ids = [p.poly_id for p in polys]
@@ -170,6 +183,9 @@ def check_log(log: LogSegment) -> list[str]:
                 bad.append(f"lane {ln.lane_id!r} {name} needs >= 2 finite (x, y) points, got {xy.shape}")
             elif np.any(np.abs(xy) > MAX_COORD_M):
                 bad.append(f"lane {ln.lane_id!r} {name} has points beyond {MAX_COORD_M:g} m")
+            elif ln.has_z:  # all three lines have heights, or none
+                _check_z(bad, f"lane {ln.lane_id!r} {name[:-3]}_z_m", getattr(ln, f"{name[:-3]}_z_m"), xy.shape[0],
+                         required=True)
     increasing("command_time_ns", log.command_time_ns)
     if log.command_source not in COMMAND_SOURCES:
         bad.append(f"command_source {log.command_source!r} must be one of {list(COMMAND_SOURCES)}")

@@ -26,7 +26,7 @@ from pipeline.render.bev import (
     render_bev,
     scene_legend,
 )
-from pipeline.types import STATIC_TYPES, Scene, SceneAgentCol
+from pipeline.types import STATIC_TYPES, CameraInfo, Scene, SceneAgentCol
 
 TABLE_COLUMNS = ("NC", "DAC", "DDC", "TTC", "EP", "C", "PDMS")  # the picture's factor table, NAVSIM order + DDC
 _FONT = cv2.FONT_HERSHEY_SIMPLEX
@@ -451,15 +451,47 @@ def scene_page(scene_id: str, png_name: str, rows: list[dict[str, str]], mcap: s
 # ---------------------------------------------------------------------------------------------- MCAP
 
 
-def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray], fail: Failures | None = None
-                     ) -> None:
-    """The scene (ego along the expert, agents per 0.1 s frame, map) plus negatives as an MCAP for Foxglove.
+_SCENE_DT_NS = 100_000_000  # agent frames and the 10 Hz ego poses of a scene
 
-    Everything is in the scene frame, published as frame ``map``; ``base_link`` follows the expert at 10 Hz. The
+
+def scene_ego_poses(scene: Scene, until_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """``(time_ns (P,), pose (P, 3))``: the scene's rear-axle poses ``x, y, yaw`` (scene frame) at 10 Hz from the
+    first history step (t0 - 1.5 s, so the input camera frames have a pose) through the expert's 4 s, continued
+    past them up to ``until_ns`` at the expert's last step (constant speed and yaw rate), since a shard keeps no
+    ego pose after 4 s but the agents run to 5 s."""
+    hist = np.asarray(scene.obs.ego_history, np.float64)[:, :3]
+    fut = np.asarray(scene.expert_future_10hz, np.float64)[:, :3]
+    t0 = int(scene.obs.t0_ns)
+    poses = [p for p in np.concatenate([hist, fut], axis=0)]
+    times = [t0 + (k - (len(hist) - 1)) * _SCENE_DT_NS for k in range(len(poses))]
+    if len(poses) >= 2:
+        a, b = poses[-2], poses[-1]
+        c, s = np.cos(a[2]), np.sin(a[2])
+        step = np.array([c * (b[0] - a[0]) + s * (b[1] - a[1]), -s * (b[0] - a[0]) + c * (b[1] - a[1]),
+                         np.arctan2(np.sin(b[2] - a[2]), np.cos(b[2] - a[2]))])  # last step in its own frame
+        while times[-1] < until_ns:
+            p = poses[-1]
+            c, s = np.cos(p[2]), np.sin(p[2])
+            poses.append(np.array([p[0] + c * step[0] - s * step[1], p[1] + s * step[0] + c * step[1],
+                                   p[2] + step[2]]))
+            times.append(times[-1] + _SCENE_DT_NS)
+    return np.array(times, np.int64), np.array(poses, np.float64).reshape(-1, 3)
+
+
+def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray], fail: Failures | None = None,
+                     camera: CameraInfo | None = None) -> None:
+    """The scene (ego along its history and the expert, agents per 0.1 s frame, map) plus negatives as an MCAP for
+    Foxglove.
+
+    Everything is in the scene frame, published as frame ``map``; ``base_link`` (the rear axle) has a pose at every
+    agent frame and camera frame (:func:`scene_ego_poses`), and ``/markers/ego`` draws the ego's box on it. With
+    ``camera`` (the calibration of the scene's log) the frames get ``/tf_static`` ``base_link → cam_front`` and
+    ``/cam_front/camera_info``, so Foxglove can project the scene into the image. Drivable areas are filled. The
     involved agents (the labeler's collision agents and the inferred TTC agents, :func:`analyse_failures`) are
     magenta; each negative's metadata names its agent (``agent_inferred`` = 1 for an inferred one).
     """
     fail = fail if fail is not None else analyse_failures(scene, rec)
+    from foxglove_schemas_protobuf.CameraCalibration_pb2 import CameraCalibration
     from foxglove_schemas_protobuf.Color_pb2 import Color
     from foxglove_schemas_protobuf.CompressedImage_pb2 import CompressedImage
     from foxglove_schemas_protobuf.CubePrimitive_pb2 import CubePrimitive
@@ -469,9 +501,11 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray],
     from foxglove_schemas_protobuf.Point3_pb2 import Point3
     from foxglove_schemas_protobuf.SceneEntityDeletion_pb2 import SceneEntityDeletion
     from foxglove_schemas_protobuf.SceneUpdate_pb2 import SceneUpdate
-    from mcap_protobuf.writer import Writer
 
     from dawam_core.io import atomic_path
+    from dawam_core.rotation import rotmat_to_quat_xyzw
+    from pipeline.log.layout import DRIVABLE_FILL_RGBA, FILL_BELOW_M
+    from pipeline.log.write import ProtobufMcap, ego_box_entity, filled_ring
 
     t0 = int(scene.obs.t0_ns)
 
@@ -490,9 +524,31 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray],
     w = scene.world
     layers = np.asarray(w.map_poly_layer).astype(str)
     ids = np.asarray(w.map_poly_id).astype(str)
+    st, va = np.asarray(w.agent_states, np.float64), np.asarray(w.agent_valid, bool)
+    cam_t = [t0 - (len(scene.obs.camera_jpegs) - 1 - k) * 500_000_000 for k in range(len(scene.obs.camera_jpegs))]
+    pose_t, poses = scene_ego_poses(scene, t0 + (st.shape[0] - 1) * _SCENE_DT_NS)
+    t_first = int(min(pose_t[0], *cam_t)) if cam_t else int(pose_t[0])
     with atomic_path(path) as tmp, open(tmp, "wb") as f:
-        writer = Writer(f)
-        # map once at t0
+        writer = ProtobufMcap(f)
+        timeline: list[tuple[int, int, str, Any]] = []  # (log time, rank at equal times, topic, message)
+        # static: the ego's box on base_link; the camera extrinsic and calibration (when known)
+        timeline.append((t_first, 0, "/markers/ego", SceneUpdate(entities=[
+            ego_box_entity(scene.ego_spec, "rear_axle", t_first)])))
+        if camera is not None:
+            ext = np.asarray(camera.ego_from_cam, np.float64)
+            tf = FrameTransform(parent_frame_id="base_link", child_frame_id=camera.frame_id)
+            stamp(tf.timestamp, t_first)
+            tf.translation.x, tf.translation.y, tf.translation.z = ext[:3, 3].tolist()
+            tf.rotation.x, tf.rotation.y, tf.rotation.z, tf.rotation.w = rotmat_to_quat_xyzw(ext[:3, :3]).tolist()
+            timeline.append((t_first, 0, "/tf_static", tf))
+            K = np.asarray(camera.K, np.float64)
+            calib = CameraCalibration(frame_id=camera.frame_id, width=int(camera.width), height=int(camera.height),
+                                      distortion_model="plumb_bob", D=[0.0] * 5, K=K.ravel().tolist(),
+                                      R=np.eye(3).ravel().tolist(),
+                                      P=np.concatenate([K, np.zeros((3, 1))], axis=1).ravel().tolist())
+            stamp(calib.timestamp, t_first)
+            timeline.append((t_first, 0, "/cam_front/camera_info", calib))
+        # map once at t0 (the scene frame is 2-D: z = 0), drivable areas filled
         for topic, sel, kind, rgb in (("/map/drivable_area", ("ROADBLOCK", "INTERSECTION", "CARPARK_AREA"),
                                        LinePrimitive.LINE_LOOP, (80, 200, 80)),
                                       ("/map/lanes", ("LANE", "LANE_CONNECTOR"), LinePrimitive.LINE_LOOP,
@@ -500,8 +556,11 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray],
                                       ("/map/crosswalks", ("CROSSWALK",), LinePrimitive.LINE_LOOP, (255, 255, 255))):
             upd = SceneUpdate()
             for m in np.flatnonzero(np.isin(layers, sel)).tolist():
+                ring = w.polygon(m)
+                fill = [filled_ring(ring, np.full(len(ring), -FILL_BELOW_M), DRIVABLE_FILL_RGBA)] \
+                    if topic == "/map/drivable_area" else []
                 ent = upd.entities.add(frame_id="map", id=f"{layers[m]}/{ids[m]}",
-                                       lines=[line(kind, w.polygon(m), colour(rgb), 0.1)],
+                                       lines=[line(kind, ring, colour(rgb), 0.1)], triangles=fill,
                                        metadata=[KeyValuePair(key="layer", value=layers[m])])
                 stamp(ent.timestamp, t0)
             if topic == "/map/lanes":
@@ -510,14 +569,14 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray],
                     ent = upd.entities.add(frame_id="map", id=f"center/{scene.lane_center_id[j]}", lines=[
                         line(LinePrimitive.LINE_STRIP, scene.lane_center_xy[a:b], colour((50, 215, 255), 0.7), 0.08)])
                     stamp(ent.timestamp, t0)
-            writer.write_message(topic, upd, log_time=t0, publish_time=t0)
+            timeline.append((t0, 0, topic, upd))
         # planning: expert and negatives (one colour per failure kind), once at t0
         upd = SceneUpdate()
         ent = upd.entities.add(frame_id="map", id="expert", lines=[line(
             LinePrimitive.LINE_STRIP, np.concatenate([np.zeros((1, 2)), scene.expert_future[:, :2]]),
             colour(EXPERT_BGR), 0.25, 0.1)])
         stamp(ent.timestamp, t0)
-        writer.write_message("/planning/expert", upd, log_time=t0, publish_time=t0)
+        timeline.append((t0, 0, "/planning/expert", upd))
         upd = SceneUpdate()
         for i in range(len(rec["dist_m"])):
             kind = str(rec["failure"][i])
@@ -532,20 +591,18 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray],
                           KeyValuePair(key="agent_inferred", value=str(int(fail.inferred[i]))),
                           KeyValuePair(key="source", value=str(rec["source"][i]))])
             stamp(ent.timestamp, t0)
-        writer.write_message("/planning/negatives", upd, log_time=t0, publish_time=t0)
-        # ego pose along the expert and agents, every 0.1 s
-        fut = np.concatenate([np.zeros((1, 3)), np.asarray(scene.expert_future_10hz, np.float64)], 0)
-        st, va = np.asarray(w.agent_states, np.float64), np.asarray(w.agent_valid, bool)
+        timeline.append((t0, 0, "/planning/negatives", upd))
+        # ego poses, agents every 0.1 s and the camera frames; then everything in time order
         tokens, types = np.asarray(w.agent_tokens).astype(str), np.asarray(w.agent_types).astype(str)
         highlight = set(fail.agent[fail.agent >= 0].tolist())
+        for t, p in zip(pose_t.tolist(), poses.tolist()):
+            tf = FrameTransform(parent_frame_id="map", child_frame_id="base_link")
+            stamp(tf.timestamp, t)
+            tf.translation.x, tf.translation.y = p[0], p[1]
+            tf.rotation.z, tf.rotation.w = float(np.sin(p[2] / 2)), float(np.cos(p[2] / 2))
+            timeline.append((t, 1, "/tf", tf))
         for f in range(st.shape[0]):
-            t = t0 + f * 100_000_000
-            if f < len(fut):
-                tf = FrameTransform(parent_frame_id="map", child_frame_id="base_link")
-                stamp(tf.timestamp, t)
-                tf.translation.x, tf.translation.y = float(fut[f, 0]), float(fut[f, 1])
-                tf.rotation.z, tf.rotation.w = float(np.sin(fut[f, 2] / 2)), float(np.cos(fut[f, 2] / 2))
-                writer.write_message("/tf", tf, log_time=t, publish_time=t)
+            t = t0 + f * _SCENE_DT_NS
             upd = SceneUpdate()
             dele = upd.deletions.add(type=SceneEntityDeletion.ALL)
             stamp(dele.timestamp, t)
@@ -563,12 +620,14 @@ def write_scene_mcap(path: str | Path, scene: Scene, rec: dict[str, np.ndarray],
                 ent = upd.entities.add(frame_id="map", id=tokens[a], cubes=[cube],
                                        metadata=[KeyValuePair(key="category", value=types[a])])
                 stamp(ent.timestamp, t)
-            writer.write_message("/markers/annotations", upd, log_time=t, publish_time=t)
-        for k, jpg in enumerate(scene.obs.camera_jpegs):
-            t = t0 - (len(scene.obs.camera_jpegs) - 1 - k) * 500_000_000
-            img = CompressedImage(frame_id="cam_front", data=bytes(jpg), format="jpeg")
+            timeline.append((t, 2, "/markers/annotations", upd))
+        for t, jpg in zip(cam_t, scene.obs.camera_jpegs):
+            img = CompressedImage(frame_id=camera.frame_id if camera is not None else "cam_front", data=bytes(jpg),
+                                  format="jpeg")
             stamp(img.timestamp, t)
-            writer.write_message("/cam_front/image_rect_compressed", img, log_time=t, publish_time=t)
+            timeline.append((t, 3, "/cam_front/image_rect_compressed", img))
+        for t, _, topic, msg in sorted(timeline, key=lambda r: (r[0], r[1])):  # stable: keeps insertion order
+            writer.write(topic, msg, t)
         writer.finish()
 
 

@@ -60,6 +60,7 @@ __all__ = [
     "derive_driving_commands",
     "import_av2_log",
     "lane_centerline_xy",
+    "lane_centerline_z_m",
     "resample_polyline_xy",
     "track_velocities_mps",
     "yaw_from_rotation",
@@ -241,6 +242,21 @@ def lane_centerline_xy(left_xy: np.ndarray, right_xy: np.ndarray) -> np.ndarray:
     count (AV2 sensor maps carry no centerline)."""
     num = max(left_xy.shape[0], right_xy.shape[0], 2)
     return 0.5 * (resample_polyline_xy(left_xy, num) + resample_polyline_xy(right_xy, num))
+
+
+def lane_centerline_z_m(left_xy: np.ndarray, left_z_m: np.ndarray, right_xy: np.ndarray,
+                        right_z_m: np.ndarray) -> np.ndarray:
+    """Heights of :func:`lane_centerline_xy`'s points: each boundary's z interpolated at the same arc-length
+    fractions (measured in x, y, as the centerline's points are), then averaged."""
+    num = max(left_xy.shape[0], right_xy.shape[0], 2)
+
+    def resample_z(xy: np.ndarray, z: np.ndarray) -> np.ndarray:
+        s_m = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(xy, axis=0), axis=1))])
+        if s_m[-1] <= 0.0:
+            return np.full(num, float(np.mean(z)))
+        return np.interp(np.linspace(0.0, s_m[-1], num), s_m, z)
+
+    return 0.5 * (resample_z(left_xy, left_z_m) + resample_z(right_xy, right_z_m))
 
 
 def derive_driving_commands(
@@ -449,21 +465,31 @@ def _read_agents(path: Path, pose_time_ns: np.ndarray, pose: np.ndarray, pose_pa
     )
 
 
-def _xy_list(points: Any, where: str) -> np.ndarray:
-    """JSON list of {x, y[, z]} -> (n, 2) float64, validated finite."""
+def _xyz_list(points: Any, where: str) -> tuple[np.ndarray, np.ndarray]:
+    """JSON list of {x, y[, z]} -> (n, 2) x, y and (n,) z (empty when no point has a z), validated finite; a z on
+    some points only is an error (heights of one record come from one survey)."""
     if not isinstance(points, list):
         raise Av2ImportError(f"{where}: expected a list of points, got {type(points).__name__}")
     try:
         xy = np.array([[p["x"], p["y"]] for p in points], dtype=np.float64).reshape(-1, 2)
+        has_z = [isinstance(p, dict) and "z" in p for p in points]
+        z = np.array([p["z"] for p in points], dtype=np.float64) if points and all(has_z) else np.zeros(0)
     except (KeyError, TypeError, ValueError) as e:
         raise Av2ImportError(f"{where}: bad point ({type(e).__name__}: {e})") from e
     if not np.all(np.isfinite(xy)):
         raise Av2ImportError(f"{where}: NaN/inf coordinate")
-    return xy
+    if any(has_z) and not all(has_z):
+        raise Av2ImportError(f"{where}: {sum(has_z)} of {len(points)} points have a z (all or none)")
+    if not np.all(np.isfinite(z)):
+        raise Av2ImportError(f"{where}: NaN/inf z at point {int(np.flatnonzero(~np.isfinite(z))[0])}")
+    return xy, z
 
 
-def _open_ring(xy: np.ndarray) -> np.ndarray:
-    return xy[:-1] if xy.shape[0] > 1 and np.array_equal(xy[0], xy[-1]) else xy
+def _open_ring(xy: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Drop a repeated closing vertex (same x, y), from both x, y and z."""
+    if xy.shape[0] > 1 and np.array_equal(xy[0], xy[-1]):
+        return xy[:-1], z[:-1] if len(z) else z
+    return xy, z
 
 
 def _opt_id(v: Any) -> str:
@@ -497,20 +523,23 @@ def _read_map(path: Path) -> MapData:
     for key in sorted(data["drivable_areas"], key=str):
         rec = data["drivable_areas"][key]
         where = f"{path}: drivable_areas[{key}].area_boundary"
-        xy = _open_ring(_xy_list(rec.get("area_boundary"), where))
+        xy, z = _open_ring(*_xyz_list(rec.get("area_boundary"), where))
         if xy.shape[0] < 3:
             raise Av2ImportError(f"{where}: polygon has {xy.shape[0]} < 3 vertices")
-        drivable.append(MapPolygon(poly_id=str(rec.get("id", key)), xy=xy, layer="ROADBLOCK"))
+        drivable.append(MapPolygon(poly_id=str(rec.get("id", key)), xy=xy, layer="ROADBLOCK", z_m=z))
 
     lanes = []
     for key in sorted(data["lane_segments"], key=str):
         rec = data["lane_segments"][key]
         where = f"{path}: lane_segments[{key}]"
-        left = _xy_list(rec.get("left_lane_boundary"), f"{where}.left_lane_boundary")
-        right = _xy_list(rec.get("right_lane_boundary"), f"{where}.right_lane_boundary")
+        left, left_z = _xyz_list(rec.get("left_lane_boundary"), f"{where}.left_lane_boundary")
+        right, right_z = _xyz_list(rec.get("right_lane_boundary"), f"{where}.right_lane_boundary")
         for name, b in (("left_lane_boundary", left), ("right_lane_boundary", right)):
             if b.shape[0] < 2:
                 raise Av2ImportError(f"{where}.{name}: polyline has {b.shape[0]} < 2 points")
+        if bool(len(left_z)) != bool(len(right_z)):
+            raise Av2ImportError(f"{where}: one lane boundary has heights (z) and the other not")
+        with_z = bool(len(left_z))
         lanes.append(Lane(
             lane_id=str(rec.get("id", key)),
             left_xy=left,
@@ -524,18 +553,22 @@ def _read_map(path: Path) -> MapData:
             lane_type=str(rec.get("lane_type") or "VEHICLE"),
             left_mark=str(rec.get("left_lane_mark_type") or ""),
             right_mark=str(rec.get("right_lane_mark_type") or ""),
+            left_z_m=left_z, right_z_m=right_z,
+            center_z_m=lane_centerline_z_m(left, left_z, right, right_z) if with_z else np.zeros(0),
         ))
 
     crosswalks = []
     for key in sorted(data["pedestrian_crossings"], key=str):
         rec = data["pedestrian_crossings"][key]
         where = f"{path}: pedestrian_crossings[{key}]"
-        e1 = _xy_list(rec.get("edge1"), f"{where}.edge1")
-        e2 = _xy_list(rec.get("edge2"), f"{where}.edge2")
-        xy = _open_ring(np.concatenate([e1, e2[::-1]], axis=0))
+        e1, z1 = _xyz_list(rec.get("edge1"), f"{where}.edge1")
+        e2, z2 = _xyz_list(rec.get("edge2"), f"{where}.edge2")
+        if bool(len(z1)) != bool(len(z2)):
+            raise Av2ImportError(f"{where}: one edge has heights (z) and the other not")
+        xy, z = _open_ring(np.concatenate([e1, e2[::-1]], axis=0), np.concatenate([z1, z2[::-1]]))
         if xy.shape[0] < 3:
             raise Av2ImportError(f"{where}: crossing has {xy.shape[0]} < 3 vertices")
-        crosswalks.append(MapPolygon(poly_id=str(rec.get("id", key)), xy=xy, layer="CROSSWALK"))
+        crosswalks.append(MapPolygon(poly_id=str(rec.get("id", key)), xy=xy, layer="CROSSWALK", z_m=z))
     return MapData(drivable=tuple(drivable), lanes=tuple(lanes), crosswalks=tuple(crosswalks))
 
 

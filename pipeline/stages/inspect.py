@@ -6,7 +6,8 @@
   spread over logs, failure kinds and time), ``charts/*.png`` (failure kinds, distance to the expert, negatives per
   scene; matplotlib, Agg), ``summary.json``, and the same summary printed as a table.
 * ``--format mcap``: ``<ID>.mcap`` per scene (layout v1 style topics in the scene frame plus ``/planning/expert`` and
-  ``/planning/negatives`` line primitives) that opens in Foxglove.
+  ``/planning/negatives`` line primitives, the ego box, filled drivable areas, and the camera calibration of the
+  scene's log when the convert manifest's input log is still there) that opens in Foxglove.
 
 The scenes come from the shard directory recorded in the negatives manifest (``shard_dir``).
 """
@@ -32,8 +33,9 @@ from dawam_core.io import (
     sha256_bytes,
     sha256_file,
 )
-from dawam_core.manifest import MANIFEST_NAME, write_manifest
+from dawam_core.manifest import MANIFEST_NAME, read_manifest, write_manifest
 from pipeline.formats.negatives import NegativeTable
+from pipeline.log import LogValidationError, read_log_camera
 from pipeline.render.inspection import (
     GALLERY_CSS,
     analyse_failures,
@@ -49,7 +51,7 @@ from pipeline.render.inspection import (
     write_scene_mcap,
 )
 from pipeline.stages.runner import stage_output
-from pipeline.types import Scene
+from pipeline.types import CameraInfo, Scene
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -92,11 +94,43 @@ class _Scenes:
             if Path(e.get("shard", "")).name not in known:
                 raise ArtifactError(f"{table.neg_dir}: mined shard {e.get('shard')} is not in {shard_dir} any more")
         self.index = {sid: i for i, sid in enumerate(self.ds.scene_ids)}
+        self._cameras: dict[str, CameraInfo | None] = {}
+        self._logs_left: list[tuple[Path, str]] | None = None
 
     def get(self, scene_id: str) -> Scene:
         if scene_id not in self.index:
             raise KeyError(f"scene {scene_id!r} is not in {self.ds.shard_dir}")
         return self.ds[self.index[scene_id]]
+
+    def camera(self, log_id: str) -> CameraInfo | None:
+        """The front-camera calibration of the log the scenes were cut from (shards keep the frames, not the
+        calibration): found among the convert manifest's input logs, each checked against its recorded sha256 and
+        read only for its metadata and camera topics. None (with a warning) when the log is gone or changed."""
+        if self._logs_left is None:
+            inputs = read_manifest(self.ds.shard_dir, stage="convert").get("inputs", {})
+            if not isinstance(inputs, dict):
+                raise ArtifactError(f"{self.ds.shard_dir}: manifest 'inputs' must be an object")
+            stems = {Path(s.path).stem for s in self.ds.shards if s.log_id == log_id}
+            # convert names a shard after its log file: try those logs first, the rest only if they fail
+            self._logs_left = sorted(((Path(k), str(v)) for k, v in inputs.items()),
+                                     key=lambda kv: (kv[0].stem not in stems, str(kv[0])))
+        while log_id not in self._cameras and self._logs_left:
+            path, sha = self._logs_left.pop(0)
+            try:
+                if not path.is_file():
+                    raise FileNotFoundError("no such file (moved since convert?)")
+                if sha256_file(path) != sha:
+                    raise ArtifactError("sha256 differs from the one recorded by convert (changed since?)")
+                found, cam = read_log_camera(path)
+            except (OSError, ArtifactError, LogValidationError) as e:
+                eprint(f"inspect: warning: log {path} gives no camera calibration: {' '.join(str(e).split())[:300]}")
+                continue
+            self._cameras.setdefault(found, cam)
+        if log_id not in self._cameras:
+            eprint(f"inspect: warning: no input log of {self.ds.shard_dir} is log {log_id!r}: the MCAP export has "
+                   "no camera calibration")
+            self._cameras[log_id] = None
+        return self._cameras[log_id]
 
 
 # ---------------------------------------------------------------------------------------------- stage
@@ -210,7 +244,7 @@ def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path
         sc, rec = scenes.get(scene), table.record(scene)
         if cfg.format == "mcap":
             p = out_dir / f"{_safe(scene)}.mcap"
-            write_scene_mcap(p, sc, rec)
+            write_scene_mcap(p, sc, rec, camera=scenes.camera(sc.obs.log_id))
         else:
             p = out_dir / f"{_safe(scene)}.png"
             fail = analyse_failures(sc, rec)
@@ -231,7 +265,7 @@ def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path
         fail = analyse_failures(sc, rec)
         if cfg.format == "mcap" or cfg.with_mcap:
             p = out_dir / "mcap" / f"{name}.mcap"
-            write_scene_mcap(p, sc, rec, fail)
+            write_scene_mcap(p, sc, rec, fail, camera=scenes.camera(sc.obs.log_id))
             files.append(str(p))
             if cfg.format == "mcap":
                 continue
