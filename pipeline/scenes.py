@@ -348,6 +348,7 @@ class NavsimSceneSpec:
     route_lane_ids: tuple[str, ...]
     centerline: np.ndarray  # (C, 3) map frame
     keyframe_red_ids: tuple[tuple[str, ...], ...]  # per keyframe t0, t0 + 0.5 s, ...: red on-route lane connectors
+    speed_limit_mps: float | None = None  # of the starting lane (PDM-Closed's IDM target speeds)
 
     def red_lights(self, map_ids: set[str]) -> dict[str, np.ndarray]:
         """PlainScene's red-light arrays: every connector red at some keyframe (and in the scene's map), on at 0.1 s
@@ -540,6 +541,8 @@ def _make_scene(log: LogSegment, tab: _LogTables, t0: float, t0_ns: int, cfg: Sc
         route_lane_ids=np.array(route_ids, dtype=str) if route_ids else np.zeros(0, "<U1"),
         centerline=centerline,
         **(navsim.red_lights(set(map(str, poly_ids_of(kept)))) if navsim is not None else {}),
+        **({"speed_limit_mps": np.array(float(navsim.speed_limit_mps))}
+           if navsim is not None and navsim.speed_limit_mps is not None else {}),
     )
     obs = Observation(
         scene_id=scene_key(log.log_id, t0_ns) if navsim is None else navsim.token,

@@ -1,11 +1,10 @@
 """NAVSIM's metric cache, reproduced: import-navsim + convert on the NAVSIM fixture give NAVSIM v1.1's own route,
 centerline and labels (results/<token>.npz, computed by NAVSIM's metric caching and pdm_score on the same files).
 
-Two levels, as the fixture's README describes them:
-- with NAVSIM's cached PDM-Closed trajectory as the EP reference (isolates import, scene cut, map, route, agents and
-  ego state): every discrete label identical, EP and PDMS within 1e-6;
-- with the toolkit's own PDM-Closed-style reference: every discrete label identical; EP differs (our reference
-  planner is not NAVSIM's PDM-Closed, docs/navsim.md) and is only bounded here.
+Two levels, as the fixture's README describes them, each with every discrete label identical and EP, PDMS within
+1e-6: with NAVSIM's cached PDM-Closed trajectory as the EP reference (isolates import, scene cut, map, route, agents
+and ego state), and with the toolkit's own PDM-Closed (what ``label`` uses), whose trajectory also equals the cached
+one.
 """
 
 from __future__ import annotations
@@ -66,6 +65,7 @@ def test_convert_cuts_exactly_navsims_scenes(scenes: list, fx: Path) -> None:
         assert np.abs(s.world_from_scene - r["ego_state_rear_axle"]).max() < 1e-6
         # NAVSIM's ego status is the logged dynamic state (float32), not differentiated poses
         np.testing.assert_array_equal(s.world.ego[3:5], r["ego_velocity"].astype(np.float64))
+        assert float(s.world.speed_limit_mps) == 13.41  # the starting lane's limit (PDM-Closed's target speeds)
 
 
 def test_route_and_centerline_equal_navsims_metric_cache(fx: Path) -> None:
@@ -125,10 +125,20 @@ def test_labels_equal_navsims(scenes: list, reference: str) -> None:
         worst["pdms"] = max(worst["pdms"], float(np.abs(lab.pdms - r["PDMS"]).max()))
         n += len(r["candidates"])
     assert n == 8 * 64
-    if reference == "navsim_cached":
-        assert worst["ep"] < 1e-6 and worst["pdms"] < 1e-6, worst
-    else:  # our PDM-Closed-style reference: progress normalised by another reference (docs/navsim.md)
-        assert worst["ep"] < 0.25, worst
+    assert worst["ep"] < 1e-6 and worst["pdms"] < 1e-6, worst
+
+
+def test_own_pdm_closed_trajectory_equals_navsims(scenes: list) -> None:
+    from pipeline.pdm.context import prepare_context
+    from pipeline.pdm.reference import plan_reference
+    from pipeline.pdm.score import planner_inputs
+
+    for s, r in scenes:
+        ctx = prepare_context(s.world)
+        poses, _ = plan_reference(ctx, planner_inputs(s.world, ctx))
+        want = to_local_poses(r["reference_xyh"], s.world_from_scene)
+        assert np.abs(poses[0, :, :2] - want[:, :2]).max() < 1e-4, s.obs.scene_id  # float32 scene storage
+        assert np.abs(np.angle(np.exp(1j * (poses[0, :, 2] - want[:, 2])))).max() < 1e-5, s.obs.scene_id
 
 
 def test_red_lights_on_route_are_in_the_scene(scenes: list) -> None:

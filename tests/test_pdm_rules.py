@@ -97,7 +97,7 @@ def test_padding_agents_are_ignored():
 @pytest.mark.parametrize("agents", [[], [agent("lead", "vehicle", 30.0, 0.0, vx=5.0)]])
 def test_builtin_reference_planner(agents):
     ctx = build_context(make_scene(agents))
-    assert ctx.reference.source == "pdm_closed_style"
+    assert ctx.reference.source == "pdm_closed"
     ref = ctx.reference.labels
     assert ref["nc"] == 1.0 and ref["dac"] == 1.0 and ref["ttc"] == 1.0
     # Free road: full speed (15 m/s IDM target, 1.5 m/s^2 from 10 m/s); behind a 5 m/s car: it slows down.

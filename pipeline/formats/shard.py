@@ -131,8 +131,10 @@ _NPZ_SPECS: Final[dict[str, tuple[str, tuple[int | None, ...]]]] = {
     # optional (NAVSIM scenes): red on-route lane connectors per 0.1 s frame
     "world.red_light_ids": ("U", (None,)),
     "world.red_light_on": ("b", (AGENT_FRAMES, None)),
+    "world.speed_limit_mps": ("f8", ()),  # optional: the starting lane's limit (NAVSIM scenes)
 }
-_OPTIONAL_KEYS: Final[frozenset[str]] = frozenset({"world.red_light_ids", "world.red_light_on"})
+_OPTIONAL_KEYS: Final[frozenset[str]] = frozenset({"world.red_light_ids", "world.red_light_on",
+                                                   "world.speed_limit_mps"})
 
 
 def _check_array(arr: np.ndarray, name: str, where: str) -> None:

@@ -45,7 +45,7 @@ class ReferenceInfo:
     """The scene's EP reference, simulated and scored once (spec §2.5: pairwise normalisation)."""
 
     states: np.ndarray  # (1, 41, 11) simulated states
-    source: str  # "given" or "pdm_closed_style"
+    source: str  # "given" or "pdm_closed"
     raw_progress_m: float
     masked_progress_m: float
     labels: dict  # the reference's own factor values (nc, dac, ddc, ttc, c, ...)
@@ -58,7 +58,7 @@ class PendingReference:
     :func:`pipeline.pdm.score.score` call simulates and scores them in one batch with its candidates (same values as
     alone: see there); reading :attr:`SceneContext.reference` first does it alone with ``solve``."""
 
-    source: str  # "given" or "pdm_closed_style"
+    source: str  # "given" or "pdm_closed"
     poses: np.ndarray
     solve: Callable[[SceneContext], ReferenceInfo]
     info: ReferenceInfo | None = None

@@ -559,3 +559,122 @@ def boxes_intersect_polygon(corners_xy: np.ndarray, ring_xy: np.ndarray) -> np.n
         hit[r[_segments_intersect(*args).any(axis=(1, 2))]] = True
     out[cand] = hit
     return out
+
+
+def point_segment_distances(p_xy: np.ndarray, a_xy: np.ndarray, b_xy: np.ndarray) -> np.ndarray:
+    """(P, S) distances of points (P, 2) to the closed segments a -> b (S, 2)."""
+    ab = b_xy - a_xy
+    t = ((p_xy[:, None] - a_xy[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-300)[None]
+    q = a_xy[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
+    return np.hypot(p_xy[:, None, 0] - q[..., 0], p_xy[:, None, 1] - q[..., 1])
+
+
+def _rings_touch(ring_a: np.ndarray, ring_b: np.ndarray) -> bool:
+    """The closed polygons share a point: a vertex of one inside the other, or crossing / touching edges."""
+    if points_in_polygon(ring_a[:1], ring_b)[0] or points_in_polygon(ring_b[:1], ring_a)[0]:
+        return True
+    a0, a1 = ring_a, np.roll(ring_a, -1, axis=0)
+    b0, b1 = ring_b, np.roll(ring_b, -1, axis=0)
+    args = np.broadcast_arrays(a0[:, None], a1[:, None], b0[None], b1[None])
+    return bool(_segments_intersect(*args).any())
+
+
+def polygon_distance(ring_a: np.ndarray, ring_b: np.ndarray) -> float:
+    """Shapely's ``a.distance(b)`` for two simple polygons (open rings): 0 when they intersect (or one contains the
+    other), else the smallest vertex-to-edge distance either way."""
+    if _rings_touch(ring_a, ring_b):
+        return 0.0
+    ea = np.roll(ring_a, -1, axis=0)
+    eb = np.roll(ring_b, -1, axis=0)
+    return float(min(point_segment_distances(ring_a, ring_b, eb).min(),
+                     point_segment_distances(ring_b, ring_a, ea).min()))
+
+
+def polygon_polyline_distance(ring: np.ndarray, line_xy: np.ndarray) -> float:
+    """Distance between a simple polygon (open ring) and a polyline (n >= 2 points): 0 when the line meets the
+    polygon (crosses an edge or has a point inside)."""
+    l0, l1 = line_xy[:-1], line_xy[1:]
+    if points_in_polygon(line_xy[:1], ring)[0]:
+        return 0.0
+    r0, r1 = ring, np.roll(ring, -1, axis=0)
+    args = np.broadcast_arrays(l0[:, None], l1[:, None], r0[None], r1[None])
+    if _segments_intersect(*args).any():
+        return 0.0
+    return float(min(point_segment_distances(ring, l0, l1).min(), point_segment_distances(line_xy, r0, r1).min()))
+
+
+def within_polygon(inner: np.ndarray, outer: np.ndarray) -> bool:
+    """Shapely's ``inner.within(outer)`` for simple polygons: every vertex of ``inner`` strictly inside ``outer`` and
+    no edge of ``inner`` crossing one of ``outer``."""
+    if not points_in_polygon(inner, outer).all():
+        return False
+    a0, a1 = inner, np.roll(inner, -1, axis=0)
+    b0, b1 = outer, np.roll(outer, -1, axis=0)
+    args = np.broadcast_arrays(a0[:, None], a1[:, None], b0[None], b1[None])
+    return not bool(_segments_intersect(*args).any())
+
+
+def segments_box_distance(p0_xy: np.ndarray, p1_xy: np.ndarray, center_xy: np.ndarray, yaw_rad: np.ndarray,
+                          half_length_m: np.ndarray, half_width_m: np.ndarray) -> np.ndarray:
+    """Distance of closed segments p0 -> p1 to oriented boxes (0 when they meet), elementwise over broadcast
+    shapes (``p0_xy``/``p1_xy``/``center_xy`` (..., 2), the rest (...)). In each box's frame: a Liang-Barsky clip
+    tells whether the segment meets the box; otherwise the distance is the smaller of the endpoints' distances to
+    the box and the box corners' distances to the segment."""
+    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
+
+    def local(p):
+        d = p - center_xy
+        return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
+
+    ax, ay = local(p0_xy)
+    bx, by = local(p1_xy)
+    hl, hw = half_length_m, half_width_m
+    dx, dy = bx - ax, by - ay
+    t_lo = np.zeros(np.broadcast(ax, hl).shape)
+    t_hi = np.ones_like(t_lo)
+    meets = np.ones(t_lo.shape, bool)
+    for p, q in ((-dx, ax + hl), (dx, hl - ax), (-dy, ay + hw), (dy, hw - ay)):
+        with np.errstate(divide="ignore", invalid="ignore"):
+            r = q / p
+        parallel = p == 0
+        meets &= ~(parallel & (q < 0))
+        t_lo = np.where(~parallel & (p < 0), np.maximum(t_lo, r), t_lo)
+        t_hi = np.where(~parallel & (p > 0), np.minimum(t_hi, r), t_hi)
+    meets &= t_lo <= t_hi
+
+    def point_box(x, y):
+        return np.hypot(np.maximum(np.abs(x) - hl, 0.0), np.maximum(np.abs(y) - hw, 0.0))
+
+    d = np.minimum(point_box(ax, ay), point_box(bx, by))
+    seg2 = np.maximum(dx * dx + dy * dy, 1e-300)
+    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+        cx, cy = sx * hl, sy * hw
+        f = np.clip(((cx - ax) * dx + (cy - ay) * dy) / seg2, 0.0, 1.0)
+        d = np.minimum(d, np.hypot(cx - (ax + f * dx), cy - (ay + f * dy)))
+    return np.where(meets, 0.0, d)
+
+
+def boxes_distance(center_a: np.ndarray, yaw_a: np.ndarray, hl_a, hw_a, center_b: np.ndarray, yaw_b: np.ndarray,
+                   hl_b, hw_b) -> np.ndarray:
+    """Distance between oriented boxes A and B, elementwise over broadcast shapes (0 when they overlap): the
+    smaller of A's edges against box B and B's edges against box A (which also covers one box inside the other)."""
+    def edges(center, yaw, hl, hw):
+        k = box_corners(center, yaw, hl, hw)  # (..., 4, 2)
+        return k, np.roll(k, -1, axis=-2)
+
+    a0, a1 = edges(center_a, yaw_a, hl_a, hw_a)
+    b0, b1 = edges(center_b, yaw_b, hl_b, hw_b)
+    ex = (..., None)
+    d_ab = segments_box_distance(a0, a1, np.asarray(center_b)[..., None, :], np.asarray(yaw_b)[ex],
+                                 np.asarray(hl_b, np.float64)[ex], np.asarray(hw_b, np.float64)[ex]).min(-1)
+    d_ba = segments_box_distance(b0, b1, np.asarray(center_a)[..., None, :], np.asarray(yaw_a)[ex],
+                                 np.asarray(hl_a, np.float64)[ex], np.asarray(hw_a, np.float64)[ex]).min(-1)
+    return np.minimum(d_ab, d_ba)
+
+
+def ego_footprint(rear_axle_pose: np.ndarray, length_m: float, width_m: float, rear_axle_to_center_m: float
+                  ) -> np.ndarray:
+    """(4, 2) corners FL, RL, RR, FR of the ego box for a rear-axle pose ``x, y, heading`` (nuPlan's CarFootprint)."""
+    x, y, h = (float(v) for v in rear_axle_pose[:3])
+    center = np.array([x + rear_axle_to_center_m * np.cos(h), y + rear_axle_to_center_m * np.sin(h)])
+    return box_corners(center, np.float64(h), length_m / 2, width_m / 2)

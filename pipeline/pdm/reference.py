@@ -1,151 +1,360 @@
-"""A PDM-Closed-style rule planner that supplies the EP reference when none is given.
+"""NAVSIM's PDM-Closed, the planner whose trajectory is the EP reference of the metric cache (spec §1.4).
 
-Like NAVSIM's PDM-Closed: 15 proposals = the route centerline at lateral offsets -1, 0, +1 m x IDM target speeds
-{0.2, 0.4, 0.6, 0.8, 1.0} of the speed limit (fallback 15 m/s; plain scenes carry no limit), each simulated with the
-same LQR + bicycle model and scored with the same scorer (EP normalised within the 15), the best PDMS kept (ties: the
-first). Differences from PDM-Closed (documented in docs/labels.md): the leading object on a proposal path is found
-from the scene's agent boxes by their projection onto the centerline (not an occupancy-map path polygon), its speed
-by finite differences of that projection, and the path is the given centerline (no lane-graph search).
+A re-implementation of NAVSIM v1.1's ``PDMClosedPlanner`` at its first (and, in metric caching, only) iteration,
+with the same numbers and orders (``navsim/planning/simulation/planner/pdm_planner/``):
+
+- **Paths**: the route centerline (a discrete path ``x, y, heading``; heading unwrapped, progress = cumulative point
+  distance, interpolated linearly by SciPy's ``interp1d`` as PDMPath does), then its parallels at -1 m and +1 m (to the
+  right and the left of each point's heading).
+- **Proposals**: 3 paths x 5 IDM target speeds (fractions 0.2 .. 1.0 of the starting lane's speed limit, else of
+  15 m/s), index = 5 * path + speed. Each starts on its path at the projection of the rear axle, with the ego's
+  longitudinal speed, and is unrolled for 40 steps of 0.1 s: IDM (min gap 1 m, headway 1.5 s, a_max 1.5, b_max 3.0,
+  exponent 10, acceleration clipped to [-b_max, a_max], no speed floor), the pose = the path at the new progress.
+- **Leading object**, updated at even steps only (odd steps reuse the previous one; step 1 reuses the zero-initialised
+  step 0, so every proposal brakes in its first step, as in NAVSIM): among objects of the observation at that step
+  that meet the driving corridor (the path from the ego's progress on, ``max target speed x 5 s`` long, buffered by
+  half the ego width) and whose centroid projects ahead of the proposal's last progress, the one nearest to the ego
+  box at its last pose; the lead is at ``progress + that distance``, moving at the object's t0 speed projected on the
+  ego heading (0 for static objects and red lights); nothing ahead: the path end, minus half the ego length.
+- **Observation** (``PDMObservation.update`` on the t0 detections): objects within 100 m of the ego centre (the
+  nearest 50 vehicles, 25 pedestrians, 10 bicycles, 50 static objects), moved at constant velocity along their
+  heading (reversed if they drive backwards) and held for 0.2 s (forecast sampled every 2 steps); the red on-route
+  lane connectors at t0 as static polygons. Objects the ego box touches at t0 (red lights: only when the ego is inside
+  one) are ignored throughout.
+- **Selection**: the 15 proposals are simulated (LQR + bicycle, :mod:`pipeline.pdm.simulate`) and scored by the same
+  scorer as the candidates but against that forecast (red lights are not obstacles for NC/TTC), EP normalised within
+  the 15; the first best PDMS wins. Its 41 poses (0 .. 4 s) are the reference; the scorer simulates them again with
+  the candidates.
+
+Known, documented differences: the corridor's square end caps are rounded (distance test), shapely's polygonal
+circle approximation of the round joins is exact here, and STRtree result order (which only breaks exact distance
+ties between two leading objects) is the objects' order above.
 """
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.interpolate import interp1d
 
+from pipeline.geometry import points_in_polygon
+from pipeline.pdm.collision import STOPPED_SPEED_MPS, AgentTracks
 from pipeline.pdm.evaluate import aggregate, evaluate_states
+from pipeline.pdm.geometry import (
+    box_corners,
+    boxes_distance,
+    boxes_intersect_polygon,
+    ego_footprint,
+    polygon_polyline_distance,
+    segments_box_distance,
+    within_polygon,
+)
 from pipeline.pdm.metrics import Polyline
 from pipeline.pdm.simulate import SIM_DT_S, SIM_STEPS, simulate
+from pipeline.types import AGENT_TYPES
+
+VEHICLE, PEDESTRIAN, BICYCLE = AGENT_TYPES
 
 
 @dataclass(frozen=True)
 class ReferencePlannerParams:
-    """PDM-Closed defaults."""
+    """PDM-Closed as NAVSIM's metric caching configures it."""
 
-    lateral_offsets_m: tuple[float, ...] = (-1.0, 0.0, 1.0)
+    lateral_offsets_m: tuple[float, ...] = (-1.0, 1.0)  # paths after the centerline itself
     speed_fractions: tuple[float, ...] = (0.2, 0.4, 0.6, 0.8, 1.0)
-    speed_limit_mps: float = 15.0
+    fallback_speed_mps: float = 15.0
     min_gap_m: float = 1.0
     headway_s: float = 1.5
     accel_max_mps2: float = 1.5
     decel_max_mps2: float = 3.0
-    idm_exponent: float = 4.0
-    max_brake_mps2: float = 10.0
+    accel_exponent: float = 10.0
+    leading_agent_update: int = 2
+    map_radius_m: float = 100.0
+    trajectory_steps: int = 50  # the planner's 5 s output: sets the corridor length
+    forecast_res: int = 2  # the forecast holds each object position for 2 steps
+    max_objects: tuple[tuple[str, int], ...] = ((VEHICLE, 50), (PEDESTRIAN, 25), (BICYCLE, 10))
+    max_static_objects: int = 50
 
 
 DEFAULT_REFERENCE = ReferencePlannerParams()
 
 
-def _path_frames(line: Polyline) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Cumulative arc length (C,), points (C, 2), unit tangents (C, 2) of the centerline vertices."""
-    xy = line.xy
-    s = np.concatenate([[0.0], np.cumsum(np.hypot(*np.diff(xy, axis=0).T))])
-    tan = np.gradient(xy, axis=0)
-    tan /= np.linalg.norm(tan, axis=1, keepdims=True)
-    return s, xy, tan
+@dataclass(frozen=True)
+class PlannerInputs:
+    """What PDM-Closed sees at t0, in the labeler's local frame (ego rear axle at the origin, heading 0).
+
+    Attributes:
+        centerline: (C, 3) the route centerline as a discrete path ``x, y, heading``.
+        speed_limit_mps: the starting lane's limit (None: the fallback speed).
+        object_xy, object_yaw, object_length, object_width, object_vxy: (N, 2), (N,), (N,), (N,), (N, 2): the t0
+            detections (box centre, heading, size, velocity; static objects have zero velocity).
+        object_type: (N,) str object types (:data:`pipeline.types.OBJECT_TYPES`).
+        red_light_rings: polygons of the red on-route lane connectors at t0.
+    """
+
+    centerline: np.ndarray
+    speed_limit_mps: float | None
+    object_xy: np.ndarray
+    object_yaw: np.ndarray
+    object_length: np.ndarray
+    object_width: np.ndarray
+    object_vxy: np.ndarray
+    object_type: np.ndarray
+    red_light_rings: tuple[np.ndarray, ...] = ()
 
 
-def _interp_path(s_q: np.ndarray, s: np.ndarray, xy: np.ndarray, tan: np.ndarray, offset_m: float | np.ndarray
-                 ) -> np.ndarray:
-    """Poses (..., 3) on the centerline shifted left by ``offset_m``; beyond the ends, extrapolate straight."""
-    sq = np.asarray(s_q)
-    idx = np.clip(np.searchsorted(s, sq, side="right") - 1, 0, len(s) - 2)
-    w = (sq - s[idx]) / (s[idx + 1] - s[idx])
-    seg = xy[idx + 1] - xy[idx]
-    p = xy[idx] + w[..., None] * seg
-    t = tan[idx] * (1 - np.clip(w, 0, 1))[..., None] + tan[idx + 1] * np.clip(w, 0, 1)[..., None]
-    t /= np.linalg.norm(t, axis=-1, keepdims=True)
-    normal = np.stack([-t[..., 1], t[..., 0]], -1)
-    p = p + offset_m * normal
-    return np.concatenate([p, np.arctan2(t[..., 1], t[..., 0])[..., None]], axis=-1)
+class _Path:
+    """PDMPath: a discrete path interpolated by progress (SciPy ``interp1d``, as NAVSIM), projected like shapely."""
+
+    def __init__(self, states: np.ndarray):
+        st = np.array(states, np.float64)
+        st[:, 2] = np.unwrap(st[:, 2], axis=0)
+        self.states = st
+        d = np.diff(st[:, :2], axis=0)
+        self.progress = np.cumsum(np.append(0.0, np.linalg.norm(d, axis=1)))
+        self.length = float(self.progress[-1])
+        self._interp = interp1d(self.progress, st, axis=0)
+        self._line = Polyline(st[:, :2])
+
+    def interpolate(self, s: np.ndarray) -> np.ndarray:
+        out = self._interp(np.clip(s, 1e-5, self.length))
+        out[..., 2] = np.arctan2(np.sin(out[..., 2]), np.cos(out[..., 2]))
+        out[np.isnan(out)] = 0.0
+        return out
+
+    def project(self, xy: np.ndarray) -> np.ndarray:
+        return self._line.project(np.atleast_2d(xy))
+
+    def substring(self, s0: float, s1: float) -> np.ndarray:
+        """The path's points with progress in [s0, s1] (clipped to the path); fewer than 2: the interpolated ends."""
+        s0, s1 = float(np.clip(s0, 0.0, self.length)), float(np.clip(s1, 0.0, self.length))
+        inside = (s0 <= self.progress) & (self.progress <= s1)
+        if inside.sum() > 1:
+            return self.states[inside, :2]
+        return self.interpolate(np.array([s0, s1]))[:, :2]
+
+    @staticmethod
+    def parallel(states: np.ndarray, offset_m: float) -> np.ndarray:
+        theta = states[:, 2] + np.pi / 2
+        return np.column_stack([states[:, 0] + np.cos(theta) * offset_m, states[:, 1] + np.sin(theta) * offset_m,
+                                states[:, 2]])
 
 
-def proposal_poses(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE) -> np.ndarray:
-    """The 15 proposals as rear-axle poses (P, 41, 3) at 0..4 s (pose 0 = the ego at the origin)."""
-    line = ctx.centerline
-    s_cl, xy, tan = _path_frames(line)
-    tracks = ctx.tracks
-    ego = ctx.ego
-    nf = min(tracks.num_frames, SIM_STEPS + 1)
-    # Only agents present in some frame can lead a proposal (an absent one is never "ahead"); dropping the others
-    # keeps the leader choice (first minimal gap, in column order) and the IDM arithmetic unchanged.
-    valid = tracks.valid[:nf]
-    cols = np.flatnonzero(valid.any(axis=0))
-    valid = valid[:, cols]
-    # Agents in path coordinates per frame: arc length and signed lateral offset of the box centre.
-    ac = tracks.center_xy[:nf][:, cols]
-    # Projection is per point: project each distinct position once (invalid entries all sit at the origin).
-    flat = ac.reshape(-1, 2)
-    s0 = float(line.project(np.zeros((1, 2)))[0])
-    live = np.flatnonzero(valid.ravel() | np.any(flat != 0.0, axis=1))
-    s_flat = np.full(flat.shape[0], s0)
-    if live.size:
-        s_flat[live] = line.project(flat[live])
-    s_a = s_flat.reshape(ac.shape[:-1])
-    foot = _interp_path(s_a, s_cl, xy, tan, 0.0)
-    nrm = np.stack([-np.sin(foot[..., 2]), np.cos(foot[..., 2])], -1)
-    l_a = ((ac - foot[..., :2]) * nrm).sum(-1)
-    v_a = np.zeros_like(s_a)
-    v_a[1:] = np.diff(s_a, axis=0) / SIM_DT_S
-    v_a[0] = v_a[1] if len(v_a) > 1 else 0.0
-    v_a = np.where(valid, v_a, 0.0)
-    half_w = tracks.half_width[:nf][:, cols]
-    half_l = tracks.half_length[:nf][:, cols]
+@dataclass(frozen=True)
+class _Objects:
+    """The planner's observation: objects (static first, then vehicles, pedestrians, bicycles, each nearest first)
+    and the red lights, with what the leading-agent search needs."""
 
-    v_init = float(np.hypot(ctx.init_state[3], ctx.init_state[4]))
-    front_m = ego.length_m / 2 + ego.rear_axle_to_center_m  # rear axle -> front bumper
-    offs = np.repeat(np.asarray(params.lateral_offsets_m), len(params.speed_fractions))
-    v_des = np.tile(np.asarray(params.speed_fractions) * params.speed_limit_mps, len(params.lateral_offsets_m))
-    n_prop = offs.size
-    s = np.full(n_prop, s0)
-    v = np.full(n_prop, v_init)
-    s_hist = np.zeros((n_prop, SIM_STEPS + 1))
-    s_hist[:, 0] = s0
-    sqrt_ab = np.sqrt(params.accel_max_mps2 * params.decel_max_mps2)
-    v_des_floor = np.maximum(v_des, 1e-3)
-    no_leader = np.full((n_prop, 1), np.inf)
-    rows = np.arange(n_prop)
-    for t in range(SIM_STEPS):
-        f = min(t, nf - 1)
-        on_path = valid[f][None, :] & (np.abs(l_a[f][None, :] - offs[:, None]) < ego.width_m / 2 + half_w[f][None, :])
-        gap = s_a[f][None, :] - half_l[f][None, :] - (s[:, None] + front_m)
-        ahead = on_path & (s_a[f][None, :] > s[:, None])
-        gap = np.concatenate([np.where(ahead, gap, np.inf), no_leader], axis=1)  # + "no leader"
-        j = np.argmin(gap, axis=1)
-        g = gap[rows, j]
-        v_lead = np.append(v_a[f], 0.0)[j]
-        s_star = params.min_gap_m + v * params.headway_s + v * (v - v_lead) / (2 * sqrt_ab)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            inter = np.where(np.isfinite(g), (np.maximum(s_star, 0.0) / np.maximum(g, 1e-3)) ** 2, 0.0)
-        acc = params.accel_max_mps2 * (1 - (v / v_des_floor) ** params.idm_exponent - inter)
-        acc = np.clip(acc, -params.max_brake_mps2, params.accel_max_mps2)
-        v = np.maximum(v + acc * SIM_DT_S, 0.0)
-        s = s + v * SIM_DT_S
-        s_hist[:, t + 1] = s
-    poses = _interp_path(s_hist, s_cl, xy, tan, offs[:, None, None])  # each proposal at its lateral offset
-    poses[:, 0] = 0.0  # the proposals start at the ego's actual t0 pose
-    poses[..., 2] = np.unwrap(poses[..., 2], axis=1)
+    center0: np.ndarray  # (N, 2) t0 box centres
+    yaw: np.ndarray  # (N,)
+    half_length: np.ndarray  # (N,)
+    half_width: np.ndarray  # (N,)
+    dxy: np.ndarray  # (N, 2) forecast velocity
+    speed: np.ndarray  # (N,) t0 speed (0 for static)
+    is_agent: np.ndarray  # (N,)
+    red_rings: tuple[np.ndarray, ...]
+    ignored: np.ndarray  # (N + R,) touched by the ego at t0
+
+    @property
+    def num(self) -> int:
+        return len(self.speed)
+
+    def centers_at(self, step: int, res: int) -> np.ndarray:
+        dt = float(res * (step // res)) * SIM_DT_S
+        return self.center0 + dt * self.dxy
+
+
+def _objects(inp: PlannerInputs, ego_box: np.ndarray, params: ReferencePlannerParams) -> _Objects:
+    ego_center = ego_box.mean(0)
+    types = inp.object_type.astype(str)
+    dist = np.hypot(inp.object_xy[:, 0] - ego_center[0], inp.object_xy[:, 1] - ego_center[1])
+    near = dist <= params.map_radius_m
+    static = np.flatnonzero(near & ~np.isin(types, AGENT_TYPES))
+    groups = [static[np.argsort(dist[static], kind="stable")][:params.max_static_objects]]
+    for typ, cap in params.max_objects:
+        g = np.flatnonzero(near & (types == typ))
+        groups.append(g[np.argsort(dist[g], kind="stable")][:cap])
+    idx = np.concatenate(groups).astype(np.int64)
+    is_agent = np.isin(types[idx], AGENT_TYPES)
+    yaw = inp.object_yaw[idx]
+    v = inp.object_vxy[idx]
+    speed = np.where(is_agent, np.hypot(v[:, 0], v[:, 1]), 0.0)
+    v_angle = np.arctan2(v[:, 1], v[:, 0])
+    forward = np.abs(np.arctan2(np.sin(yaw - v_angle), np.cos(yaw - v_angle))) < np.pi / 2
+    heading = np.where(forward, yaw, np.arctan2(np.sin(yaw + np.pi), np.cos(yaw + np.pi)))
+    dxy = np.where(is_agent[:, None], np.stack([np.cos(heading) * speed, np.sin(heading) * speed], -1), 0.0)
+    hl, hw = inp.object_length[idx] / 2, inp.object_width[idx] / 2
+    corners = box_corners(inp.object_xy[idx], yaw, hl, hw)
+    touched = boxes_intersect_polygon(corners, ego_box) if len(idx) else np.zeros(0, bool)
+    red_touched = [bool(boxes_intersect_polygon(ego_box[None], r)[0] and within_polygon(ego_box, r))
+                   for r in inp.red_light_rings]
+    return _Objects(center0=inp.object_xy[idx], yaw=yaw, half_length=hl, half_width=hw, dxy=dxy, speed=speed,
+                    is_agent=is_agent, red_rings=tuple(inp.red_light_rings),
+                    ignored=np.concatenate([touched, red_touched]).astype(bool))
+
+
+def _unroll(path: _Path, objs: _Objects, v0: float, targets: np.ndarray, ego, params: ReferencePlannerParams,
+            corridor_len_m: float) -> np.ndarray:
+    """The proposals (len(targets), 41, 3) of one path."""
+    n = len(targets)
+    s_init = float(path.project(np.zeros((1, 2)))[0])
+    prog = np.zeros((n, SIM_STEPS + 1))
+    vel = np.zeros((n, SIM_STEPS + 1))
+    prog[:, 0], vel[:, 0] = s_init, v0
+    poses = np.zeros((n, SIM_STEPS + 1, 3))
+    poses[:, 0] = path.interpolate(np.array([s_init]))[0]
+    lead = np.zeros((n, SIM_STEPS + 1, 3))  # progress, velocity, rear length
+    corridor = path.substring(s_init, s_init + corridor_len_m)
+    half_w = ego.width_m / 2
+    rings = [r for r, ring in enumerate(objs.red_rings)  # red lights do not move: tested once per path
+             if not objs.ignored[objs.num + r] and polygon_polyline_distance(ring, corridor) <= half_w]
+    ring_c = np.array([_centroid(objs.red_rings[r]) for r in rings]).reshape(-1, 2)
+    ring_prog = path.project(ring_c) if rings else np.zeros(0)
+    # every update step's corridor objects and their progress, found in one batch (the forecast is known upfront)
+    steps = np.arange(params.leading_agent_update, SIM_STEPS + 1, params.leading_agent_update)
+    members, member_prog = _corridor_members(objs, steps, corridor, half_w, params, path)
+    a, b, g0, hw = params.accel_max_mps2, params.decel_max_mps2, params.min_gap_m, params.headway_s
+    for t in range(1, SIM_STEPS + 1):
+        if t % params.leading_agent_update != 0:
+            lead[:, t] = lead[:, t - 1]
+        else:
+            boxes = members[t]
+            obj_prog = np.concatenate([member_prog[t], ring_prog])
+            if not obj_prog.size:
+                lead[:, t] = (path.length, 0.0, ego.length_m / 2)
+            else:
+                centers = objs.centers_at(t, params.forecast_res)[boxes]
+                ego_poses = poses[:, t - 1]
+                ego_c = ego_poses[:, :2] + ego.rear_axle_to_center_m * np.stack(
+                    [np.cos(ego_poses[:, 2]), np.sin(ego_poses[:, 2])], -1)
+                d = np.empty((n, obj_prog.size))
+                if len(boxes):  # (n proposals, objects)
+                    d[:, :len(boxes)] = boxes_distance(
+                        ego_c[:, None], ego_poses[:, None, 2], ego.length_m / 2, ego.width_m / 2, centers[None],
+                        objs.yaw[boxes][None], objs.half_length[boxes][None], objs.half_width[boxes][None])
+                for k, r in enumerate(rings):  # 0 with the ego centre inside, else the ring edges' distance
+                    ring = objs.red_rings[r]
+                    d_edges = segments_box_distance(ring[None], np.roll(ring, -1, axis=0)[None], ego_c[:, None],
+                                                    ego_poses[:, None, 2], ego.length_m / 2, ego.width_m / 2).min(1)
+                    d[:, len(boxes) + k] = np.where(points_in_polygon(ego_c, ring), 0.0, d_edges)
+                speeds = np.concatenate([objs.speed[boxes], np.zeros(len(rings))])
+                yaws = np.concatenate([objs.yaw[boxes], np.zeros(len(rings))])
+                for j in range(n):
+                    cur = prog[j, t - 1]
+                    ahead = np.flatnonzero(obj_prog > cur)
+                    if ahead.size:
+                        k = int(ahead[int(np.argmin(d[j, ahead]))])
+                        v_lead = 0.0
+                        if speeds[k] > 0:  # agents only; static objects and red lights stand still
+                            rel = yaws[k] - ego_poses[j, 2]
+                            v_lead = speeds[k] * np.cos(np.arctan2(np.sin(rel), np.cos(rel)))
+                        lead[j, t] = (cur + d[j, k], v_lead, 0.0)
+                    else:
+                        lead[j, t] = (path.length, 0.0, ego.length_m / 2)
+        x, v = prog[:, t - 1], vel[:, t - 1]
+        x_lead, v_lead, l_rear = lead[:, t, 0], lead[:, t, 1], lead[:, t, 2]
+        s_star = g0 + v * hw + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
+        s_alpha = np.maximum(x_lead - x - l_rear, g0)
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            v_dot = a * (1 - (v / targets) ** params.accel_exponent - (s_star / s_alpha) ** 2)
+        v_dot = np.clip(v_dot, -b, a)
+        prog[:, t] = x + SIM_DT_S * v
+        vel[:, t] = v + SIM_DT_S * v_dot
+        poses[:, t] = path.interpolate(prog[:, t])
     return poses
 
 
-def plan_reference(ctx, params: ReferencePlannerParams = DEFAULT_REFERENCE, poses: np.ndarray | None = None
-                   ) -> tuple[np.ndarray, dict]:
-    """Simulated states (1, 41, 11) of the best-scoring proposal, and its per-candidate evaluation (each entry with
-    a leading axis of 1), so the caller need not evaluate the reference again (evaluations are per candidate).
-    ``poses``: the proposals when already planned (:func:`proposal_poses`)."""
-    poses = proposal_poses(ctx, params) if poses is None else poses
+def _centroid(ring: np.ndarray) -> np.ndarray:
+    """Area centroid of a simple polygon (shapely's ``centroid``)."""
+    x, y = ring[:, 0], ring[:, 1]
+    xn, yn = np.roll(x, -1), np.roll(y, -1)
+    cross = x * yn - xn * y
+    area = cross.sum() / 2
+    if abs(area) < 1e-12:
+        return ring.mean(0)
+    return np.array([((x + xn) * cross).sum() / (6 * area), ((y + yn) * cross).sum() / (6 * area)])
+
+
+def _corridor_members(objs: _Objects, steps: np.ndarray, corridor: np.ndarray, half_w: float,
+                      params: ReferencePlannerParams, path: _Path
+                      ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
+    """Per update step: the non-ignored objects (observation order) that meet the corridor (distance to the corridor
+    line <= half the ego width) and the progress of their centroids on the path."""
+    members = {int(t): np.zeros(0, np.int64) for t in steps}
+    progress = {int(t): np.zeros(0) for t in steps}
+    if not objs.num:
+        return members, progress
+    dt = np.array([float(params.forecast_res * (int(t) // params.forecast_res)) * SIM_DT_S for t in steps])
+    centers = objs.center0[None] + dt[:, None, None] * objs.dxy[None]  # (T, N, 2)
+    reach = np.hypot(objs.half_length, objs.half_width) + half_w
+    lo, hi = corridor.min(0), corridor.max(0)
+    ok = (~objs.ignored[:objs.num])[None] & np.all(centers + reach[None, :, None] >= lo, -1) \
+        & np.all(centers - reach[None, :, None] <= hi, -1)
+    pt, pn = np.nonzero(ok)  # (step, object) pairs, steps ascending then objects ascending
+    if not pt.size:
+        return members, progress
+    # only the corridor segments whose bounding box comes within reach of a pair's centre
+    a, b = corridor[:-1], corridor[1:]
+    seg_lo, seg_hi = np.minimum(a, b), np.maximum(a, b)
+    c, r = centers[pt, pn], reach[pn, None]
+    near = ((seg_lo[None, :, 0] <= c[:, None, 0] + r) & (seg_hi[None, :, 0] >= c[:, None, 0] - r)
+            & (seg_lo[None, :, 1] <= c[:, None, 1] + r) & (seg_hi[None, :, 1] >= c[:, None, 1] - r))
+    i, j = np.nonzero(near)
+    hit = np.zeros(pt.size, bool)
+    if i.size:
+        k = pn[i]
+        d = segments_box_distance(a[j], b[j], c[i], objs.yaw[k], objs.half_length[k], objs.half_width[k])
+        hit[np.unique(i[d <= half_w])] = True
+    pt, pn = pt[hit], pn[hit]
+    prog = path.project(centers[pt, pn]) if pt.size else np.zeros(0)
+    for n_t, t in enumerate(steps):
+        sel = pt == n_t
+        members[int(t)] = pn[sel]
+        progress[int(t)] = prog[sel]
+    return members, progress
+
+
+def forecast_tracks(objs: _Objects, n_frames: int, params: ReferencePlannerParams) -> AgentTracks:
+    """The planner's observation as the scorer's agent tracks (red lights and t0-touched objects left out)."""
+    keep = np.flatnonzero(~objs.ignored[:objs.num])
+    dt = np.array([float(params.forecast_res * (t // params.forecast_res)) * SIM_DT_S for t in range(n_frames)])
+    center = objs.center0[keep][None] + dt[:, None, None] * objs.dxy[keep][None]
+    ones = np.ones((n_frames, len(keep)))
+    return AgentTracks(center_xy=center, yaw=ones * objs.yaw[keep], half_length=ones * objs.half_length[keep],
+                       half_width=ones * objs.half_width[keep], valid=np.ones((n_frames, len(keep)), bool),
+                       is_agent_type=objs.is_agent[keep],
+                       stopped=~objs.is_agent[keep] | (objs.speed[keep] <= STOPPED_SPEED_MPS))
+
+
+def proposal_poses(ctx, inp: PlannerInputs, params: ReferencePlannerParams = DEFAULT_REFERENCE
+                   ) -> tuple[np.ndarray, _Objects]:
+    """The 15 proposals as rear-axle poses (15, 41, 3) at 0..4 s, and the planner's observation."""
+    ego = ctx.ego
+    limit = inp.speed_limit_mps
+    base = params.fallback_speed_mps if limit is None or not np.isfinite(limit) else float(limit)
+    targets = np.asarray(params.speed_fractions, np.float64) * base
+    corridor_len = abs(float(targets.max())) * params.trajectory_steps * SIM_DT_S
+    objs = _objects(inp, ego_footprint(np.zeros(3), ego.length_m, ego.width_m, ego.rear_axle_to_center_m), params)
+    center = np.asarray(inp.centerline, np.float64)
+    paths = [center] + [_Path.parallel(center, off) for off in params.lateral_offsets_m]
+    v0 = float(ctx.init_state[3])  # the rear axle's longitudinal velocity
+    poses = np.concatenate([_unroll(_Path(p), objs, v0, targets, ego, params, corridor_len) for p in paths])
+    poses[..., 2] = np.unwrap(poses[..., 2], axis=1)
+    return poses, objs
+
+
+def plan_reference(ctx, inp: PlannerInputs, params: ReferencePlannerParams = DEFAULT_REFERENCE
+                   ) -> tuple[np.ndarray, int]:
+    """PDM-Closed's chosen proposal: its poses (1, 41, 3) and its index among the 15."""
+    poses, objs = proposal_poses(ctx, inp, params)
     states = simulate(poses, ctx.init_state, ctx.ego)
-    return best_proposal(ctx, states, evaluate_states(ctx, states))
-
-
-def best_proposal(ctx, states: np.ndarray, ev: dict) -> tuple[np.ndarray, dict]:
-    """The best-PDMS proposal (ties: the first) of simulated proposals (P, 41, 11) and their evaluation, with EP
-    normalised within the proposals (PDM-Closed's batch)."""
+    fctx = dataclasses.replace(ctx, tracks=forecast_tracks(objs, ctx.tracks.num_frames, params),
+                               red_light_rings=(), red_light_on=np.zeros((ctx.red_light_on.shape[0], 0), bool),
+                               pending_reference=None)
+    ev = evaluate_states(fctx, states)
     masked = ev["progress_raw_m"] * ev["multiplier"]
-    pdms = aggregate(ctx, ev, float(masked.max()))["pdms"]  # EP normalised within the proposal batch
+    pdms = aggregate(fctx, ev, float(masked.max()))["pdms"]
     best = int(np.argmax(pdms))
-    k = states.shape[0]
-    ev_best = {key: (v[best:best + 1] if isinstance(v, np.ndarray) and v.shape[:1] == (k,) else v)
-               for key, v in ev.items()}
-    return states[best:best + 1], ev_best
+    return poses[best:best + 1], best

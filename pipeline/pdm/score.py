@@ -17,9 +17,9 @@ from dawam_core.se2 import to_local_xy
 from pipeline.pdm.context import SIM_TIMES_S, Mode, PendingReference, ReferenceInfo, SceneContext, prepare_context
 from pipeline.pdm.evaluate import aggregate, eval_blocks, evaluate_states
 from pipeline.pdm.labels import LabelCol, Labels
-from pipeline.pdm.reference import best_proposal, plan_reference, proposal_poses
+from pipeline.pdm.reference import PlannerInputs, plan_reference
 from pipeline.pdm.simulate import resample_columns, resample_poses, simulate, simulate_columns
-from pipeline.types import FUTURE_DT_S, PACIFICA, EgoSpec, PlainScene
+from pipeline.types import FUTURE_DT_S, PACIFICA, EgoSpec, PlainScene, SceneAgentCol
 
 
 def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v1",
@@ -34,7 +34,7 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
         reference_poses: optional (R, 3) rear-axle poses of the EP reference in the *scene* frame at
             ``reference_times_s`` (R,) seconds after t0 (the golden ``ref_poses``/``ref_times``); the t0 ego pose is
             prepended unless the first time is 0 (NAVSIM's cached PDM-Closed trajectory starts at its own t0
-            pose). None: the built-in PDM-Closed-style planner (:mod:`pipeline.pdm.reference`).
+            pose). None: PDM-Closed's trajectory (:mod:`pipeline.pdm.reference`).
         ego_history: optional (H, 11) v2 history states in the local frame for HC.
         source: name used in error messages.
 
@@ -55,8 +55,30 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
         poses = local[None]
         pending = PendingReference("given", resample_poses(poses, times, SIM_TIMES_S), _solve_reference)
     else:
-        pending = PendingReference("pdm_closed_style", proposal_poses(ctx), _solve_reference)
+        poses, _ = plan_reference(ctx, planner_inputs(scene, ctx))
+        pending = PendingReference("pdm_closed", poses, _solve_reference)
     return dataclasses.replace(ctx, pending_reference=pending)
+
+
+def planner_inputs(scene: PlainScene, ctx: SceneContext) -> PlannerInputs:
+    """What PDM-Closed sees of a scene at t0, in the context's local frame: the centerline with its headings, the
+    agents valid at frame 0, the red on-route connectors at t0, the starting lane's speed limit."""
+    origin = ctx.world_from_local
+    cl = scene.centerline.astype(np.float64)
+    centerline = np.column_stack([to_local_xy(cl[:, :2], origin), cl[:, 2] - origin[2]])
+    live = scene.agent_valid[0] & (scene.agent_tokens != "") & (scene.agent_types != "")
+    st = scene.agent_states[0, live].astype(np.float64)
+    c, s_ = np.cos(origin[2]), np.sin(origin[2])
+    vxy = st[:, [SceneAgentCol.VX, SceneAgentCol.VY]]
+    limit = float(scene.speed_limit_mps)
+    return PlannerInputs(
+        centerline=centerline, speed_limit_mps=limit if np.isfinite(limit) else None,
+        object_xy=to_local_xy(st[:, [SceneAgentCol.CX, SceneAgentCol.CY]], origin),
+        object_yaw=st[:, SceneAgentCol.YAW] - origin[2], object_length=st[:, SceneAgentCol.LENGTH],
+        object_width=st[:, SceneAgentCol.WIDTH],
+        object_vxy=np.column_stack([c * vxy[:, 0] + s_ * vxy[:, 1], -s_ * vxy[:, 0] + c * vxy[:, 1]]),
+        object_type=scene.agent_types[live].astype(str),
+        red_light_rings=tuple(r for r, on in zip(ctx.red_light_rings, ctx.red_light_on[0]) if on))
 
 
 def _reference_info(source: str, ref_states: np.ndarray, ev: dict) -> ReferenceInfo:
@@ -69,12 +91,8 @@ def _reference_info(source: str, ref_states: np.ndarray, ev: dict) -> ReferenceI
 def _solve_reference(ctx: SceneContext) -> ReferenceInfo:
     """The reference simulated and scored on its own."""
     p = ctx.pending_reference
-    if p.source == "given":
-        ref_states = simulate(p.poses, ctx.init_state, ctx.ego)
-        ev = evaluate_states(ctx, ref_states)
-    else:
-        ref_states, ev = plan_reference(ctx, poses=p.poses)
-    return _reference_info(p.source, ref_states, ev)
+    ref_states = simulate(p.poses, ctx.init_state, ctx.ego)
+    return _reference_info(p.source, ref_states, evaluate_states(ctx, ref_states))
 
 
 def _speed_fit_projection(ref_xyh: np.ndarray) -> np.ndarray:
@@ -156,10 +174,7 @@ def _score_chunk(ctx: SceneContext, cand: np.ndarray, times: np.ndarray, timings
     if joint:
         ev_ref = {k: (v[:nr] if isinstance(v, np.ndarray) and v.shape[:1] == (nr + kk,) else v) for k, v in ev.items()}
         ev = {k: (v[nr:] if isinstance(v, np.ndarray) and v.shape[:1] == (nr + kk,) else v) for k, v in ev.items()}
-        if pend.source == "given":
-            pend.info = _reference_info(pend.source, states[:1], ev_ref)
-        else:
-            pend.info = _reference_info(pend.source, *best_proposal(ctx, states[:nr], ev_ref))
+        pend.info = _reference_info(pend.source, states[:1], ev_ref)
     return ev
 
 

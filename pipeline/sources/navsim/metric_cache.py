@@ -33,6 +33,7 @@ import numpy as np
 
 from dawam_core.se2 import wrap_angle
 from pipeline.geometry import points_in_polygon
+from pipeline.pdm.geometry import ego_footprint, point_segment_distances, polygon_distance
 from pipeline.sources.navsim.nuplan_map import MapLane, MapRoadblock, NuPlanMapData
 from pipeline.types import PACIFICA, EgoSpec
 
@@ -72,41 +73,7 @@ def _point_polygon_distance(p: np.ndarray, ring: np.ndarray) -> float:
     """Distance of a point to a polygon (0 inside)."""
     if points_in_polygon(p[None], ring)[0]:
         return 0.0
-    return float(_point_segments_distance(p[None], ring, np.roll(ring, -1, axis=0)).min())
-
-
-def _point_segments_distance(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """(P, S) distances of points (P, 2) to segments a->b (S, 2)."""
-    ab = b - a
-    t = ((p[:, None] - a[None]) * ab[None]).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-18)[None]
-    q = a[None] + np.clip(t, 0.0, 1.0)[..., None] * ab[None]
-    return np.hypot(*(p[:, None] - q).transpose(2, 0, 1))
-
-
-def _polygon_distance(ring_a: np.ndarray, ring_b: np.ndarray) -> float:
-    """Distance between two polygons (0 when they overlap or one contains the other)."""
-    if points_in_polygon(ring_a, ring_b).any() or points_in_polygon(ring_b, ring_a).any():
-        return 0.0
-    ea, eb = np.roll(ring_a, -1, axis=0), np.roll(ring_b, -1, axis=0)
-    d = min(_point_segments_distance(ring_a, ring_b, eb).min(), _point_segments_distance(ring_b, ring_a, ea).min())
-    if d > 0 and _edges_cross(ring_a, ring_b):
-        return 0.0
-    return float(d)
-
-
-def _edges_cross(ring_a: np.ndarray, ring_b: np.ndarray) -> bool:
-    a0, a1 = ring_a, np.roll(ring_a, -1, axis=0)
-    b0, b1 = ring_b, np.roll(ring_b, -1, axis=0)
-
-    def orient(p, q, r):
-        cross = (q[..., 0] - p[..., 0]) * (r[..., 1] - p[..., 1]) - (q[..., 1] - p[..., 1]) * (r[..., 0] - p[..., 0])
-        return np.sign(cross)
-
-    o1 = orient(a0[:, None], a1[:, None], b0[None])
-    o2 = orient(a0[:, None], a1[:, None], b1[None])
-    o3 = orient(b0[None], b1[None], a0[:, None])
-    o4 = orient(b0[None], b1[None], a1[:, None])
-    return bool(np.any((o1 * o2 < 0) & (o3 * o4 < 0)))
+    return float(point_segment_distances(p[None], ring, np.roll(ring, -1, axis=0)).min())
 
 
 def _overlap_area_m2(ring_a: np.ndarray, ring_b: np.ndarray, cell_m: float = LOOP_AREA_CELL_M) -> float:
@@ -266,14 +233,6 @@ def _cut_loops(g: _Graph, route: list[str]) -> list[str]:
     return route
 
 
-def _ego_box(pose: np.ndarray, ego: EgoSpec) -> np.ndarray:
-    c, s = np.cos(pose[2]), np.sin(pose[2])
-    center = pose[:2] + ego.rear_axle_to_center_m * np.array([c, s])
-    hl, hw = ego.length_m / 2, ego.width_m / 2
-    local = np.array([[hl, hw], [-hl, hw], [-hl, -hw], [hl, -hw]])
-    return center + local @ np.array([[c, s], [-s, c]])
-
-
 def _starting_lane(g: _Graph, pose: np.ndarray, route_lanes: Sequence[str], ego: EgoSpec) -> str:
     """``_get_starting_lane``."""
     p = pose[:2]
@@ -286,13 +245,13 @@ def _starting_lane(g: _Graph, pose: np.ndarray, route_lanes: Sequence[str], ego:
             errs.append(abs(float(wrap_angle(path[i, 2] - pose[2]))))
     if hits:
         return hits[int(np.argmin(errs))]
-    box = _ego_box(pose, ego)
+    box = ego_footprint(pose, ego.length_m, ego.width_m, ego.rear_axle_to_center_m)
     center = box.mean(0)
     best, best_d = "", np.inf
     for lid in route_lanes:
         if points_in_polygon(center[None], g.lanes[lid].polygon)[0]:
             return lid
-        d = _polygon_distance(g.lanes[lid].polygon, box)
+        d = polygon_distance(g.lanes[lid].polygon, box)
         if d < best_d:
             best, best_d = lid, d
     if not best:

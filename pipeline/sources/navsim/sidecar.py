@@ -102,8 +102,14 @@ def read_navsim_sidecar(path: Path) -> tuple[list[NavsimSceneSpec], dict[str, li
                 raise SidecarError(f"{path}: frame {f.get('token')}: traffic_lights must be [lane_connector_id, "
                                    "is_red] pairs")
             reds.append(tuple(lc for lc, red in tl if red and lc in on_route))
+        limit = mc.get("speed_limit_mps")
+        if limit is not None and (isinstance(limit, bool) or not isinstance(limit, (int, float))
+                                  or not 0 < limit < 100):
+            raise SidecarError(f"{where}.metric_cache.speed_limit_mps: expected null or a speed in (0, 100) m/s, "
+                               f"got {limit!r}")
         specs.append(NavsimSceneSpec(
             token=token, t0_ns=t0_ns,
             ego_dynamic_state=np.asarray(eds, np.float32).astype(np.float64),
-            route_lane_ids=lanes, centerline=cl, keyframe_red_ids=tuple(reds)))
+            route_lane_ids=lanes, centerline=cl, keyframe_red_ids=tuple(reds),
+            speed_limit_mps=None if limit is None else float(limit)))
     return specs, skipped
