@@ -22,6 +22,7 @@ What the runner owns, so that no stage reimplements it:
 from __future__ import annotations
 
 import json
+import os
 from collections.abc import Callable, Iterator, Sequence
 from contextlib import contextmanager
 from dataclasses import dataclass, field
@@ -103,6 +104,20 @@ class _Job:
     force: bool
 
 
+# Inputs shared by many units (a NAVSIM map.gpkg of hundreds of MB read by every log of its city) are hashed once
+# per stage run and process: the memo is keyed by the file's identity, size and change times, and is cleared when a
+# stage run starts (pool workers live for one run).
+_HASH_MEMO: dict[tuple[str, int, int, int, int, int], str] = {}
+
+
+def _sha256_memo(path: str) -> str:
+    st = os.stat(path)
+    key = (os.path.realpath(path), st.st_dev, st.st_ino, st.st_size, st.st_mtime_ns, st.st_ctime_ns)
+    if key not in _HASH_MEMO:
+        _HASH_MEMO[key] = sha256_file(path)
+    return _HASH_MEMO[key]
+
+
 def _input_hashes(unit: Unit, out_dir: Path) -> dict[str, dict[str, str]]:
     """role → path and sha256 of each input; inputs inside ``out_dir`` (an earlier unit's output) are recorded
     relative to it, so records do not depend on where the output directory lives."""
@@ -110,7 +125,7 @@ def _input_hashes(unit: Unit, out_dir: Path) -> dict[str, dict[str, str]]:
     root = out_dir.resolve()
     for role, path in unit.inputs:
         try:
-            sha = sha256_file(path)
+            sha = _sha256_memo(path)
         except IsADirectoryError:
             raise ArtifactError(f"{path}: is a directory, expected a file ({role})") from None
         resolved = Path(path).resolve()
@@ -199,6 +214,7 @@ def run_stage(stage: str, out_dir: str | Path, units: Sequence[Unit], fn: UnitFn
         dup = sorted({r for r in records if records.count(r) > 1})
         raise ValueError(f"{stage}: several inputs would write the same outputs {dup}; input names must be unique")
     config_sha = sha256_json(config)
+    _HASH_MEMO.clear()
     jobs = [_Job(fn, u, out_dir, stage, format_version, config_sha, force) for u in units]
     results = map_units(_execute, jobs, workers=workers, backend=(backend or None), desc=stage, unit=unit_word)
     values, rejected, resumed = collect(results, names, stage)
