@@ -99,10 +99,13 @@ def _cmd_score_scene(args: argparse.Namespace) -> int:
 
 
 def _cmd_label(args: argparse.Namespace) -> int:
-    from pipeline.stages.label import LabelStageConfig, run_label
+    from pipeline.stages.label import LabelStageConfig, run_label, run_label_candidates
 
     cfg = _load(LabelStageConfig, args, "label")
-    man = run_label(args.shards, args.vocab, args.out, cfg)
+    if args.candidates is not None:
+        man = run_label_candidates(args.shards, args.candidates, args.out, cfg)
+    else:
+        man = run_label(args.shards, args.vocab, args.out, cfg)
     return _exit(man, man["counts"]["shards_labelled"])
 
 
@@ -204,9 +207,15 @@ def build_parser() -> argparse.ArgumentParser:
     p.set_defaults(func=_cmd_build_bank)
 
     # label
-    p = add("label", "Label a trajectory set (K×8×3 .npy) in every scene with NAVSIM PDM factors.")
+    p = add("label", "Label a trajectory set (K×8×3 .npy) in every scene, or each scene's own candidate set (.npz "
+                     "keyed by scene id), with NAVSIM PDM factors.")
     p.add_argument("shards", type=Path, help="shard directory")
-    p.add_argument("--vocab", type=Path, required=True, help="K×8×3 .npy trajectories (e.g. BANK/vocab_4096.npy)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--vocab", type=Path, help="K×8×3 .npy trajectories labelled in every scene (e.g. "
+                     "BANK/vocab_4096.npy)")
+    src.add_argument("--candidates", type=Path, metavar="FILE.npz",
+                     help="per-scene candidate sets: one K×8×3 array per scene id (NAVSIM scenes: the token), same K "
+                     "for all, t0 rear-axle frame; scenes without a key are skipped")
     p.add_argument("--out", type=Path, required=True, help="label directory")
     from pipeline.stages.label import LabelStageConfig
 

@@ -31,6 +31,7 @@ def test_labels_written_resumable_and_looked_up(shard_dir, tmp_path):
     man = run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
     assert man["counts"]["scenes"] == 8 and man["counts"]["candidates"] == 12
     assert man["columns"][: 7] == ["NC", "DAC", "DDC", "EP", "TTC", "C", "PDMS"]
+    assert man["candidates_kind"] == "vocabulary" and LabelTable(out).kind == "vocabulary"
     files = sorted(out.rglob("*.npy"))
     before = {p: p.read_bytes() for p in files}
     table = LabelTable(out)
@@ -66,6 +67,14 @@ def test_bad_trajectory_files(tmp_path):
         load_trajectories(tmp_path / "junk.npy")
     with pytest.raises(FileNotFoundError):
         load_trajectories(tmp_path / "missing.npy")
+    t = 0.5 * np.arange(1, 9)
+    poses = np.stack([t, 0 * t, 0 * t], -1)[None]
+    np.save(tmp_path / "deg.npy", poses + [0.0, 0.0, 45.0])  # headings in degrees
+    with pytest.raises(ValueError, match=r"deg\.npy: headings reach 45 \(expected radians"):
+        load_trajectories(tmp_path / "deg.npy")
+    np.save(tmp_path / "int.npy", poses.astype(np.int64))
+    with pytest.raises(ValueError, match="expected float poses"):
+        load_trajectories(tmp_path / "int.npy")
 
 
 def test_label_cli(shard_dir, tmp_path, capsys):
