@@ -620,56 +620,54 @@ def segments_box_distance(p0_xy: np.ndarray, p1_xy: np.ndarray, center_xy: np.nd
     shapes (``p0_xy``/``p1_xy``/``center_xy`` (..., 2), the rest (...)). In each box's frame: a Liang-Barsky clip
     tells whether the segment meets the box; otherwise the distance is the smaller of the endpoints' distances to
     the box and the box corners' distances to the segment."""
-    c, s = np.cos(yaw_rad), np.sin(yaw_rad)
-
-    def local(p):
-        d = p - center_xy
-        return c * d[..., 0] + s * d[..., 1], -s * d[..., 0] + c * d[..., 1]
-
-    ax, ay = local(p0_xy)
-    bx, by = local(p1_xy)
-    hl, hw = half_length_m, half_width_m
+    c, s = np.cos(yaw_rad)[..., None], np.sin(yaw_rad)[..., None]
+    ends = np.stack(np.broadcast_arrays(p0_xy, p1_xy), axis=-2) - np.asarray(center_xy)[..., None, :]  # (..., 2, 2)
+    lx = c * ends[..., 0] + s * ends[..., 1]  # (..., 2) box-frame x of both ends
+    ly = -s * ends[..., 0] + c * ends[..., 1]
+    hl = np.asarray(half_length_m, np.float64)[..., None]
+    hw = np.asarray(half_width_m, np.float64)[..., None]
+    ax, bx, ay, by = lx[..., 0], lx[..., 1], ly[..., 0], ly[..., 1]
     dx, dy = bx - ax, by - ay
-    t_lo = np.zeros(np.broadcast(ax, hl).shape)
-    t_hi = np.ones_like(t_lo)
-    meets = np.ones(t_lo.shape, bool)
-    for p, q in ((-dx, ax + hl), (dx, hl - ax), (-dy, ay + hw), (dy, hw - ay)):
-        with np.errstate(divide="ignore", invalid="ignore"):
-            r = q / p
-        parallel = p == 0
-        meets &= ~(parallel & (q < 0))
-        t_lo = np.where(~parallel & (p < 0), np.maximum(t_lo, r), t_lo)
-        t_hi = np.where(~parallel & (p > 0), np.minimum(t_hi, r), t_hi)
-    meets &= t_lo <= t_hi
-
-    def point_box(x, y):
-        return np.hypot(np.maximum(np.abs(x) - hl, 0.0), np.maximum(np.abs(y) - hw, 0.0))
-
-    d = np.minimum(point_box(ax, ay), point_box(bx, by))
-    seg2 = np.maximum(dx * dx + dy * dy, 1e-300)
-    for sx, sy in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
-        cx, cy = sx * hl, sy * hw
-        f = np.clip(((cx - ax) * dx + (cy - ay) * dy) / seg2, 0.0, 1.0)
-        d = np.minimum(d, np.hypot(cx - (ax + f * dx), cy - (ay + f * dy)))
-    return np.where(meets, 0.0, d)
+    # Liang-Barsky against |x| <= hl, |y| <= hw: p * t <= q for the four sides
+    p = np.stack(np.broadcast_arrays(-dx, dx, -dy, dy), -1)
+    q = np.stack(np.broadcast_arrays(ax + hl[..., 0], hl[..., 0] - ax, ay + hw[..., 0], hw[..., 0] - ay), -1)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        r = q / p
+    t_lo = np.max(np.where(p < 0, r, 0.0), axis=-1)
+    t_hi = np.min(np.where(p > 0, r, 1.0), axis=-1)
+    meets = ~np.any((p == 0) & (q < 0), axis=-1) & (t_lo <= t_hi)
+    # endpoints to the box
+    d_end = np.hypot(np.maximum(np.abs(lx) - hl, 0.0), np.maximum(np.abs(ly) - hw, 0.0)).min(-1)
+    # box corners to the segment
+    kx = _CORNER_SIGNS[:, 0] * hl  # (..., 4)
+    ky = _CORNER_SIGNS[:, 1] * hw
+    seg2 = np.maximum(dx * dx + dy * dy, 1e-300)[..., None]
+    f = np.clip(((kx - ax[..., None]) * dx[..., None] + (ky - ay[..., None]) * dy[..., None]) / seg2, 0.0, 1.0)
+    d_corner = np.hypot(kx - (ax[..., None] + f * dx[..., None]), ky - (ay[..., None] + f * dy[..., None])).min(-1)
+    return np.where(meets, 0.0, np.minimum(d_end, d_corner))
 
 
 def boxes_distance(center_a: np.ndarray, yaw_a: np.ndarray, hl_a, hw_a, center_b: np.ndarray, yaw_b: np.ndarray,
                    hl_b, hw_b) -> np.ndarray:
     """Distance between oriented boxes A and B, elementwise over broadcast shapes (0 when they overlap): the
-    smaller of A's edges against box B and B's edges against box A (which also covers one box inside the other)."""
-    def edges(center, yaw, hl, hw):
-        k = box_corners(center, yaw, hl, hw)  # (..., 4, 2)
-        return k, np.roll(k, -1, axis=-2)
+    smaller of A's edges against box B and B's edges against box A (which also covers one box inside the other),
+    in one batch of 8 segments per pair."""
+    shape = np.broadcast_shapes(np.shape(center_a)[:-1], np.shape(center_b)[:-1], np.shape(yaw_a), np.shape(yaw_b),
+                                np.shape(hl_a), np.shape(hw_a), np.shape(hl_b), np.shape(hw_b))
+    ca = np.broadcast_to(np.asarray(center_a, np.float64), shape + (2,))
+    cb = np.broadcast_to(np.asarray(center_b, np.float64), shape + (2,))
+    ya, yb, la, wa, lb, wb = (np.broadcast_to(np.asarray(v, np.float64), shape)
+                              for v in (yaw_a, yaw_b, hl_a, hw_a, hl_b, hw_b))
+    ka, kb = box_corners(ca, ya, la, wa), box_corners(cb, yb, lb, wb)  # (..., 4, 2)
+    p0 = np.concatenate([ka, kb], axis=-2)  # (..., 8, 2): A's edges, then B's
+    p1 = np.concatenate([np.roll(ka, -1, axis=-2), np.roll(kb, -1, axis=-2)], axis=-2)
 
-    a0, a1 = edges(center_a, yaw_a, hl_a, hw_a)
-    b0, b1 = edges(center_b, yaw_b, hl_b, hw_b)
-    ex = (..., None)
-    d_ab = segments_box_distance(a0, a1, np.asarray(center_b)[..., None, :], np.asarray(yaw_b)[ex],
-                                 np.asarray(hl_b, np.float64)[ex], np.asarray(hw_b, np.float64)[ex]).min(-1)
-    d_ba = segments_box_distance(b0, b1, np.asarray(center_a)[..., None, :], np.asarray(yaw_a)[ex],
-                                 np.asarray(hl_a, np.float64)[ex], np.asarray(hw_a, np.float64)[ex]).min(-1)
-    return np.minimum(d_ab, d_ba)
+    # A's edges are measured against box B, B's edges against box A: per segment (..., 8), the other box's
+    # centre, heading and half sizes
+    side = np.arange(8) < 4
+    centers = np.where(side[:, None], cb[..., None, :], ca[..., None, :])
+    yaw, hl, hw = (np.where(side, vb[..., None], va[..., None]) for va, vb in ((ya, yb), (la, lb), (wa, wb)))
+    return segments_box_distance(p0, p1, centers, yaw, hl, hw).min(-1)
 
 
 def ego_footprint(rear_axle_pose: np.ndarray, length_m: float, width_m: float, rear_axle_to_center_m: float

@@ -4,8 +4,8 @@ A re-implementation of NAVSIM v1.1's ``PDMClosedPlanner`` at its first (and, in 
 with the same numbers and orders (``navsim/planning/simulation/planner/pdm_planner/``):
 
 - **Paths**: the route centerline (a discrete path ``x, y, heading``; heading unwrapped, progress = cumulative point
-  distance, interpolated linearly by SciPy's ``interp1d`` as PDMPath does), then its parallels at -1 m and +1 m (to the
-  right and the left of each point's heading).
+  distance, interpolated linearly with SciPy ``interp1d``'s arithmetic, as PDMPath does), then its parallels at
+  -1 m and +1 m (to the right and the left of each point's heading).
 - **Proposals**: 3 paths x 5 IDM target speeds (fractions 0.2 .. 1.0 of the starting lane's speed limit, else of
   15 m/s), index = 5 * path + speed. Each starts on its path at the projection of the rear axle, with the ego's
   longitudinal speed, and is unrolled for 40 steps of 0.1 s: IDM (min gap 1 m, headway 1.5 s, a_max 1.5, b_max 3.0,
@@ -37,7 +37,6 @@ import dataclasses
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.interpolate import interp1d
 
 from pipeline.geometry import points_in_polygon
 from pipeline.pdm.collision import STOPPED_SPEED_MPS, AgentTracks
@@ -115,11 +114,20 @@ class _Path:
         d = np.diff(st[:, :2], axis=0)
         self.progress = np.cumsum(np.append(0.0, np.linalg.norm(d, axis=1)))
         self.length = float(self.progress[-1])
-        self._interp = interp1d(self.progress, st, axis=0)
         self._line = Polyline(st[:, :2])
 
     def interpolate(self, s: np.ndarray) -> np.ndarray:
-        out = self._interp(np.clip(s, 1e-5, self.length))
+        """Poses at progress ``s``: SciPy ``interp1d(progress, states)`` (linear; its exact arithmetic: left
+        searchsorted, ``slope * (s - s_lo) + y_lo``; the progress is already sorted) on ``s`` clipped to
+        [1e-5, length], heading wrapped, NaN (zero-length path) -> 0, as PDMPath. Written out because it runs 120
+        times per scene and SciPy's call overhead was a quarter of the planner's time."""
+        x = self.progress
+        q = np.clip(np.asarray(s, np.float64), 1e-5, self.length)
+        hi = np.clip(np.searchsorted(x, q), 1, len(x) - 1)
+        lo = hi - 1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            slope = (self.states[hi] - self.states[lo]) / (x[hi] - x[lo])[..., None]
+        out = slope * (q - x[lo])[..., None] + self.states[lo]
         out[..., 2] = np.arctan2(np.sin(out[..., 2]), np.cos(out[..., 2]))
         out[np.isnan(out)] = 0.0
         return out
