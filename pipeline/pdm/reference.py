@@ -203,74 +203,104 @@ def _objects(inp: PlannerInputs, ego_box: np.ndarray, params: ReferencePlannerPa
                     ignored=np.concatenate([touched, red_touched]).astype(bool))
 
 
-def _unroll(path: _Path, objs: _Objects, v0: float, targets: np.ndarray, ego, params: ReferencePlannerParams,
-            corridor_len_m: float) -> np.ndarray:
-    """The proposals (len(targets), 41, 3) of one path."""
-    n = len(targets)
+@dataclass(frozen=True)
+class _PathPlan:
+    """One path's fixed parts: where the ego starts on it, its corridor, and what meets the corridor when."""
+
+    path: _Path
+    s_init: float
+    rings: list[int]  # red lights meeting the corridor (they do not move: tested once)
+    ring_prog: np.ndarray
+    members: dict[int, np.ndarray]  # update step -> objects meeting the corridor (observation order)
+    member_prog: dict[int, np.ndarray]
+
+
+def _path_plan(path: _Path, objs: _Objects, ego, params: ReferencePlannerParams, corridor_len_m: float) -> _PathPlan:
     s_init = float(path.project(np.zeros((1, 2)))[0])
-    prog = np.zeros((n, SIM_STEPS + 1))
-    vel = np.zeros((n, SIM_STEPS + 1))
-    prog[:, 0], vel[:, 0] = s_init, v0
-    poses = np.zeros((n, SIM_STEPS + 1, 3))
-    poses[:, 0] = path.interpolate(np.array([s_init]))[0]
-    lead = np.zeros((n, SIM_STEPS + 1, 3))  # progress, velocity, rear length
     corridor = path.substring(s_init, s_init + corridor_len_m)
     half_w = ego.width_m / 2
-    rings = [r for r, ring in enumerate(objs.red_rings)  # red lights do not move: tested once per path
+    rings = [r for r, ring in enumerate(objs.red_rings)
              if not objs.ignored[objs.num + r] and polygon_polyline_distance(ring, corridor) <= half_w]
     ring_c = np.array([_centroid(objs.red_rings[r]) for r in rings]).reshape(-1, 2)
     ring_prog = path.project(ring_c) if rings else np.zeros(0)
     # every update step's corridor objects and their progress, found in one batch (the forecast is known upfront)
     steps = np.arange(params.leading_agent_update, SIM_STEPS + 1, params.leading_agent_update)
     members, member_prog = _corridor_members(objs, steps, corridor, half_w, params, path)
+    return _PathPlan(path, s_init, rings, ring_prog, members, member_prog)
+
+
+def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarray, ego,
+            params: ReferencePlannerParams) -> np.ndarray:
+    """The proposals (len(plans) * len(targets), 41, 3): path-major, all paths unrolled together (each proposal's
+    arithmetic is its own; batching only shares the numpy calls)."""
+    n = len(targets)
+    rows = [np.arange(i * n, (i + 1) * n) for i in range(len(plans))]
+    m = n * len(plans)
+    v_target = np.tile(targets, len(plans))
+    prog = np.zeros((m, SIM_STEPS + 1))
+    vel = np.zeros((m, SIM_STEPS + 1))
+    poses = np.zeros((m, SIM_STEPS + 1, 3))
+    for pl, r in zip(plans, rows):
+        prog[r, 0] = pl.s_init
+        poses[r, 0] = pl.path.interpolate(np.array([pl.s_init]))[0]
+    vel[:, 0] = v0
+    lead = np.zeros((m, SIM_STEPS + 1, 3))  # progress, velocity, rear length
+    free = np.array([[pl.path.length, 0.0, ego.length_m / 2] for pl in plans])
+    hl_e, hw_e = ego.length_m / 2, ego.width_m / 2
     a, b, g0, hw = params.accel_max_mps2, params.decel_max_mps2, params.min_gap_m, params.headway_s
     for t in range(1, SIM_STEPS + 1):
         if t % params.leading_agent_update != 0:
             lead[:, t] = lead[:, t - 1]
         else:
-            boxes = members[t]
-            obj_prog = np.concatenate([member_prog[t], ring_prog])
-            if not obj_prog.size:
-                lead[:, t] = (path.length, 0.0, ego.length_m / 2)
-            else:
-                centers = objs.centers_at(t, params.forecast_res)[boxes]
-                ego_poses = poses[:, t - 1]
-                ego_c = ego_poses[:, :2] + ego.rear_axle_to_center_m * np.stack(
-                    [np.cos(ego_poses[:, 2]), np.sin(ego_poses[:, 2])], -1)
+            ego_poses = poses[:, t - 1]
+            ego_c = ego_poses[:, :2] + ego.rear_axle_to_center_m * np.stack(
+                [np.cos(ego_poses[:, 2]), np.sin(ego_poses[:, 2])], -1)
+            union = np.unique(np.concatenate([pl.members[t] for pl in plans]))
+            d_box = None
+            if union.size:  # (all proposals, union of the paths' corridor objects)
+                centers = objs.centers_at(t, params.forecast_res)[union]
+                d_box = boxes_distance(ego_c[:, None], ego_poses[:, None, 2], hl_e, hw_e, centers[None],
+                                       objs.yaw[union][None], objs.half_length[union][None],
+                                       objs.half_width[union][None])
+            for i, (pl, r) in enumerate(zip(plans, rows)):
+                boxes = pl.members[t]
+                obj_prog = np.concatenate([pl.member_prog[t], pl.ring_prog])
+                if not obj_prog.size:
+                    lead[r, t] = free[i]
+                    continue
                 d = np.empty((n, obj_prog.size))
-                if len(boxes):  # (n proposals, objects)
-                    d[:, :len(boxes)] = boxes_distance(
-                        ego_c[:, None], ego_poses[:, None, 2], ego.length_m / 2, ego.width_m / 2, centers[None],
-                        objs.yaw[boxes][None], objs.half_length[boxes][None], objs.half_width[boxes][None])
-                for k, r in enumerate(rings):  # 0 with the ego centre inside, else the ring edges' distance
-                    ring = objs.red_rings[r]
-                    d_edges = segments_box_distance(ring[None], np.roll(ring, -1, axis=0)[None], ego_c[:, None],
-                                                    ego_poses[:, None, 2], ego.length_m / 2, ego.width_m / 2).min(1)
-                    d[:, len(boxes) + k] = np.where(points_in_polygon(ego_c, ring), 0.0, d_edges)
-                speeds = np.concatenate([objs.speed[boxes], np.zeros(len(rings))])
-                yaws = np.concatenate([objs.yaw[boxes], np.zeros(len(rings))])
-                for j in range(n):
-                    cur = prog[j, t - 1]
+                if boxes.size:
+                    d[:, :boxes.size] = d_box[r][:, np.searchsorted(union, boxes)]
+                for k, ri in enumerate(pl.rings):  # 0 with the ego centre inside, else the ring edges' distance
+                    ring = objs.red_rings[ri]
+                    d_edges = segments_box_distance(ring[None], np.roll(ring, -1, axis=0)[None], ego_c[r, None],
+                                                    ego_poses[r, None, 2], hl_e, hw_e).min(1)
+                    d[:, boxes.size + k] = np.where(points_in_polygon(ego_c[r], ring), 0.0, d_edges)
+                speeds = np.concatenate([objs.speed[boxes], np.zeros(len(pl.rings))])
+                yaws = np.concatenate([objs.yaw[boxes], np.zeros(len(pl.rings))])
+                for j, row in enumerate(r):
+                    cur = prog[row, t - 1]
                     ahead = np.flatnonzero(obj_prog > cur)
                     if ahead.size:
                         k = int(ahead[int(np.argmin(d[j, ahead]))])
                         v_lead = 0.0
                         if speeds[k] > 0:  # agents only; static objects and red lights stand still
-                            rel = yaws[k] - ego_poses[j, 2]
+                            rel = yaws[k] - ego_poses[row, 2]
                             v_lead = speeds[k] * np.cos(np.arctan2(np.sin(rel), np.cos(rel)))
-                        lead[j, t] = (cur + d[j, k], v_lead, 0.0)
+                        lead[row, t] = (cur + d[j, k], v_lead, 0.0)
                     else:
-                        lead[j, t] = (path.length, 0.0, ego.length_m / 2)
+                        lead[row, t] = free[i]
         x, v = prog[:, t - 1], vel[:, t - 1]
         x_lead, v_lead, l_rear = lead[:, t, 0], lead[:, t, 1], lead[:, t, 2]
         s_star = g0 + v * hw + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
         s_alpha = np.maximum(x_lead - x - l_rear, g0)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            v_dot = a * (1 - (v / targets) ** params.accel_exponent - (s_star / s_alpha) ** 2)
+            v_dot = a * (1 - (v / v_target) ** params.accel_exponent - (s_star / s_alpha) ** 2)
         v_dot = np.clip(v_dot, -b, a)
         prog[:, t] = x + SIM_DT_S * v
         vel[:, t] = v + SIM_DT_S * v_dot
-        poses[:, t] = path.interpolate(prog[:, t])
+        for pl, r in zip(plans, rows):
+            poses[r, t] = pl.path.interpolate(prog[r, t])
     return poses
 
 
@@ -348,7 +378,8 @@ def proposal_poses(ctx, inp: PlannerInputs, params: ReferencePlannerParams = DEF
     center = np.asarray(inp.centerline, np.float64)
     paths = [center] + [_Path.parallel(center, off) for off in params.lateral_offsets_m]
     v0 = float(ctx.init_state[3])  # the rear axle's longitudinal velocity
-    poses = np.concatenate([_unroll(_Path(p), objs, v0, targets, ego, params, corridor_len) for p in paths])
+    plans = [_path_plan(_Path(p), objs, ego, params, corridor_len) for p in paths]
+    poses = _unroll(plans, objs, v0, targets, ego, params)
     poses[..., 2] = np.unwrap(poses[..., 2], axis=1)
     return poses, objs
 
