@@ -53,9 +53,25 @@ def triangulate_ring(xy_m: np.ndarray) -> np.ndarray:
         return np.zeros((0, 3), np.int64)
     eps = _REL_EPS * scale
     idx = [i for i in range(n) if not np.array_equal(xy[i], xy[(i + 1) % n])]
+    idx = _drop_straight(xy, idx, eps)
     if ring_area_m2(xy[idx]) < 0:
         idx.reverse()  # work counter-clockwise: ears are then the left turns
     return np.array([(idx[a], idx[b], idx[c]) for a, b, c in _clip_ears(xy[idx], eps)], np.int64).reshape(-1, 3)
+
+
+def _drop_straight(xy: np.ndarray, idx: list[int], eps: float) -> list[int]:
+    """The ring without the interior points of straight runs (collinear with both neighbours and between them): they
+    add no triangle, but every ear test would check them (map polygons are often sampled every metre)."""
+    if len(idx) <= 3:
+        return idx
+    p = xy[idx]
+    a, c = np.roll(p, 1, axis=0), np.roll(p, -1, axis=0)
+    cross = (p[:, 0] - a[:, 0]) * (c[:, 1] - p[:, 1]) - (p[:, 1] - a[:, 1]) * (c[:, 0] - p[:, 0])
+    ahead = (p[:, 0] - a[:, 0]) * (c[:, 0] - p[:, 0]) + (p[:, 1] - a[:, 1]) * (c[:, 1] - p[:, 1]) > 0  # no spike
+    keep = ~((np.abs(cross) <= eps) & ahead)
+    if keep.sum() < 3:
+        return idx
+    return [i for i, k in zip(idx, keep) if k]
 
 
 def _clip_ears(pts: np.ndarray, eps: float) -> list[tuple[int, int, int]]:

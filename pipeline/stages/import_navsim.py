@@ -34,6 +34,7 @@ class ImportNavsimConfig:
     undistort: bool = field_help("undistort CAM_F0 frames whose calibration has distortion (off: keep the raw pixels "
                                  "NAVSIM agents see, pinhole K only)", default=True)
     workers: int = field_help("worker processes (0 = inline)", default=0)
+    backend: str = field_help("serial | process | ray (one log per task either way)", default="")
     force: bool = field_help("rewrite logs that already exist", default=False)
 
     def __post_init__(self) -> None:
@@ -43,6 +44,8 @@ class ImportNavsimConfig:
             raise ValueError("jpeg_quality must be in 1..100")
         if self.workers < 0:
             raise ValueError("workers must be >= 0")
+        if self.backend not in ("", "serial", "process", "ray"):
+            raise ValueError(f"backend {self.backend!r} must be serial, process or ray")
         safe_name(self.map_version, "map_version")
 
 
@@ -158,7 +161,8 @@ def run_import_navsim(logs: Path, maps_root: Path, out_dir: Path, *, sensor_blob
     config = manifest_config(cfg) | {"scene_filter": window_rules}
     with stage_output(out_dir, "import-navsim"):
         result = run_stage("import-navsim", out_dir, units, _import_one, config=config,
-                           format_version=NAVSIM_IMPORT_VERSION, workers=cfg.workers, force=cfg.force,
+                           format_version=NAVSIM_IMPORT_VERSION, workers=cfg.workers, backend=cfg.backend,
+                           force=cfg.force,
                            unit_word="log")
         rejected = list(result.rejected)
         logs_rejected, missing = len(rejected), sorted(set(flt.tokens or ()) - found)
