@@ -347,8 +347,9 @@ def mine_scene(scene: Scene, bank_poses: np.ndarray, bank_idx: np.ndarray, bank_
     steps = failure_steps(labels, k)
     kind, step = primary_failure(qual, steps)
     sel = select_negatives(dist, kind, cands[:k], cfg.max_per_scene)
-    # agent involved in the primary failure, where the labeler reports one (collisions)
-    agent = np.where(kind == FailureKind.COLLISION, np.asarray(labels.collision_agent, np.int64)[:k], -1)
+    # agent involved in the primary failure, as the labeler reports it (collisions and TTC violations)
+    agent = np.where(kind == FailureKind.COLLISION, np.asarray(labels.collision_agent, np.int64)[:k],
+                     np.where(kind == FailureKind.TTC, np.asarray(labels.ttc_agent, np.int64)[:k], -1))
     ag = agent[sel]
     tokens = np.asarray(scene.world.agent_tokens).astype(str)
     agent_id = np.array([tokens[a] if 0 <= a < len(tokens) else "" for a in ag.tolist()], dtype=str)

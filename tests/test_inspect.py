@@ -127,9 +127,10 @@ def test_inspect_mcap(mined, tmp_path):
 # ------------------------------------------------------------------------------------------------ what the labels saw
 
 
-def _hand_built(kind: str, offset_m: float = -0.8, agent_id: str = "parked"):
+def _hand_built(kind: str, offset_m: float = -0.8, agent_id: str = "parked", legacy: bool = False):
     """The parked-car scene with one candidate scored by the labeler, as a negatives record of ``kind``
-    (``collision``: the labeler's collision step and agent; ``ttc``: its TTC step and no agent, as mining stores)."""
+    (``collision``: the labeler's collision step and agent; ``ttc``: its TTC step and agent, as mining stores;
+    ``legacy``: no agent, as negatives mined before the labeler reported TTC agents)."""
     from pipeline.pdm import LabelCol, build_context, score
 
     scene = cut_scenes(make_log())[0][0]
@@ -139,7 +140,7 @@ def _hand_built(kind: str, offset_m: float = -0.8, agent_id: str = "parked"):
     m = lab.matrix(np.float32)
     step = float(lab.collision_step[0] if kind == "collision" else lab.ttc_step[0])
     assert np.isfinite(step)
-    agent = int(lab.collision_agent[0]) if kind == "collision" else -1
+    agent = -1 if legacy else int(lab.collision_agent[0] if kind == "collision" else lab.ttc_agent[0])
     rec = {"poses": cand[None].astype(np.float32), "labels": m[:1], "dist_m": np.array([0.5], np.float32),
            "failure": np.array([kind]), "failure_mask": np.zeros(1, np.int8),
            "first_failure_s": np.array([0.1 * step], np.float32), "agent_index": np.array([agent], np.int32),
@@ -186,10 +187,27 @@ def test_collision_footprint_is_the_simulated_ego_and_overlaps_the_agent():
 
 
 def test_ttc_negative_names_its_agent(tmp_path):
-    """A TTC negative (the labeler reports no agent) names the agent found at the TTC step, marked inferred."""
-    from pipeline.render.inspection import analyse_failures, scene_page, table_rows
+    """The labeler reports the agent of a TTC violation; mining stores it and the picture names and outlines it,
+    with the frame of the projected-box contact."""
+    from pipeline.render.bev import HIGHLIGHT_BGR
+    from pipeline.render.inspection import analyse_failures, render_scene_parts, table_rows
 
     scene, rec, columns, step = _hand_built("ttc", offset_m=-0.7)
+    assert rec["agent_index"][0] == 0  # the labeler's ttc_agent
+    fail = analyse_failures(scene, rec)
+    assert fail.agent[0] == 0 and not fail.inferred[0] and fail.agent_id == ("parked",)
+    assert step <= fail.agent_frame[0] <= step + 9
+    assert table_rows(rec, columns, fail)[1]["agent"] == "parked"
+    bev, _ = render_scene_parts(scene, rec, columns, size_px=400, range_m=40.0, with_camera=False, fail=fail)
+    assert np.any(np.all(bev == np.array(HIGHLIGHT_BGR, np.uint8), axis=-1))  # outlined
+
+
+def test_legacy_ttc_negative_infers_its_agent(tmp_path):
+    """A TTC negative mined before the labeler reported TTC agents names the agent found at the TTC step, marked
+    inferred."""
+    from pipeline.render.inspection import analyse_failures, scene_page, table_rows
+
+    scene, rec, columns, step = _hand_built("ttc", offset_m=-0.7, legacy=True)
     fail = analyse_failures(scene, rec)
     assert fail.agent[0] == 0 and fail.inferred[0] and fail.agent_id == ("parked",)
     assert step <= fail.agent_frame[0] <= step + 9
@@ -268,7 +286,7 @@ def test_mine_argoverse_logs(tmp_path):
     assert summ["scenes"] > 10
     assert summ["fraction_with_negatives"] > 0.5  # the issue: negatives in most scenes
     assert sum(summ["per_kind"].values()) == summ["negatives"]
-    # the gallery spreads over both logs, and every TTC negative names its (inferred) agent
+    # the gallery spreads over both logs, and every TTC negative names the agent the labeler reported
     index = (tmp_path / "gallery" / "index.html").read_text()
     assert all(d.name in index for d in AV2_DIR.iterdir() if d.is_dir())
     from pipeline.render.inspection import analyse_failures
@@ -281,8 +299,9 @@ def test_mine_argoverse_logs(tmp_path):
         rec = table.record(sid)
         if (rec["failure"] == "ttc").any():
             fail = analyse_failures(scenes.get(sid), rec)
-            ttc += int((rec["failure"] == "ttc").sum())
-            named += int(np.sum(fail.inferred[rec["failure"] == "ttc"]))
+            is_ttc = rec["failure"] == "ttc"
+            ttc += int(is_ttc.sum())
+            named += int(np.sum((rec["agent_index"][is_ttc] >= 0) & ~fail.inferred[is_ttc]))
     assert ttc > 0 and named == ttc
 
 

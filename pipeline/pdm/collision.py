@@ -527,8 +527,10 @@ def _relative_angle(ego: EgoBoxes, kt: np.ndarray, agent_x: np.ndarray, agent_y:
 def time_to_collision(ego: EgoBoxes, tracks: AgentTracks, num_steps: int, non_drivable: np.ndarray,
                       multiple_lanes: Callable[[np.ndarray, np.ndarray], np.ndarray],
                       rear_in_intersection: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                      narrow: FclNarrowphase) -> tuple[np.ndarray, np.ndarray]:
-    """NAVSIM's ``_calculate_ttc``: returns (ttc (K,) {0, 1}, first violating step (K,), inf = none).
+                      narrow: FclNarrowphase) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """NAVSIM's ``_calculate_ttc``: returns (ttc (K,) {0, 1}, first violating step (K,), inf = none, and the agent
+    column of that violation (K,), -1 = none: the first in (step, offset) order; several agents at the same step and
+    offset, which NAVSIM orders by its STRtree, give the lowest column).
 
     Ego steps ``0 .. num_steps-1`` (v1: 41, v2: 32); each ego box is translated (not rotated) by speed * dt along its
     heading for dt = 0, 0.3, 0.6, 0.9 s and checked against the agents at frame ``t + offset``.
@@ -536,9 +538,10 @@ def time_to_collision(ego: EgoBoxes, tracks: AgentTracks, num_steps: int, non_dr
     kk, ss = ego.speed.shape
     ttc = np.ones(kk)
     step = np.full(kk, np.inf)
+    agent = np.full(kk, -1, np.int64)
     steps = max(0, min(num_steps, ss, tracks.num_frames))
     if steps == 0 or tracks.live.size == 0 or kk == 0:
-        return ttc, step
+        return ttc, step, agent
     sc = _Scorer(ego, tracks, narrow)
     a = tracks.flat
     dir_x, dir_y = ego.cos * ego.speed, ego.sin * ego.speed  # m/s along the heading
@@ -559,7 +562,7 @@ def time_to_collision(ego: EgoBoxes, tracks: AgentTracks, num_steps: int, non_dr
             kr, tr = k[rest], t[rest]
             area = non_drivable[kr, tr] | multiple_lanes(kr, tr) | rear_in_intersection(kr, tr)
             viol[rest[area]] = True
-        return viol, {}
+        return viol, {"key": e.key[idx]}
 
     # The projection is linear in the offset: the box spanned by offsets 0 and max bounds all of them.
     far_x = ego.cx[:, :steps] + dir_x[:, :steps] * (max(TTC_OFFSETS) * 0.1)
@@ -570,11 +573,24 @@ def time_to_collision(ego: EgoBoxes, tracks: AgentTracks, num_steps: int, non_dr
                               np.maximum(ego.cx[:, :steps], far_x), np.maximum(ego.cy[:, :steps], far_y), steps,
                               sc.ego_r, tracks.window_bounds(starts, steps, max(TTC_OFFSETS)), order)
     bounds = np.searchsorted(w, np.arange(len(starts) + 1))
+    found_k: list[np.ndarray] = []
+    found_n: list[np.ndarray] = []
+    found_key: list[np.ndarray] = []
     for wi, t0 in enumerate(starts.tolist()):
         pk, pa = wk[bounds[wi]:bounds[wi + 1]], wa[bounds[wi]:bounds[wi + 1]]
         keep = ~sc.found[pk, pa] & (sc.stop_key[pk] >= t0 * n_off)
         ent = sc.entries(pk[keep], pa[keep], t0, min(t0 + WINDOW_STEPS, steps), TTC_OFFSETS, moving, dir_x, dir_y)
-        for k, _, t, f in sc.resolve(ent, classify):
-            np.minimum.at(step, k[f["stop"]], t[f["stop"]].astype(np.float64))
+        for k, n, t, f in sc.resolve(ent, classify):
+            stop = f["stop"]
+            np.minimum.at(step, k[stop], t[stop].astype(np.float64))
+            found_k.append(k[stop])
+            found_n.append(n[stop])
+            found_key.append(f["key"][stop])
     ttc[np.isfinite(step)] = 0.0
-    return ttc, step
+    fk = np.concatenate(found_k) if found_k else np.zeros(0, np.int64)
+    if fk.size:  # per candidate, its violation with the smallest (step, offset) key, then the lowest column
+        fn, fkey = np.concatenate(found_n), np.concatenate(found_key)
+        order = np.lexsort((fn, fkey, fk))
+        first = np.concatenate([[True], fk[order][1:] != fk[order][:-1]])
+        agent[fk[order][first]] = fn[order][first]
+    return ttc, step, agent

@@ -134,8 +134,8 @@ def evaluate_states(ctx: SceneContext, states: np.ndarray, timings: dict | None 
     col = no_at_fault_collision(boxes, ctx.tracks, areas.non_drivable, areas.multiple_lanes, narrow)
     t2 = time.perf_counter()
     timings["collision"] = timings.get("collision", 0.0) + (t2 - t1)
-    ttc, ttc_step = time_to_collision(boxes, ctx.tracks, ctx.ttc_steps, areas.non_drivable, areas.multiple_lanes,
-                                      areas.rear_in_intersection, narrow)
+    ttc, ttc_step, ttc_agent = time_to_collision(boxes, ctx.tracks, ctx.ttc_steps, areas.non_drivable,
+                                                 areas.multiple_lanes, areas.rear_in_intersection, narrow)
     t3 = time.perf_counter()
     timings["ttc"] = timings.get("ttc", 0.0) + (t3 - t2)
     timings["fcl_calls"] = timings.get("fcl_calls", 0) + narrow.calls
@@ -151,7 +151,8 @@ def evaluate_states(ctx: SceneContext, states: np.ndarray, timings: dict | None 
                        if ctx.ego_history is not None else 1.0)
     nan = np.full(kk, np.nan)
     out = dict(nc=col.nc, dac=dac, ddc=ddc, ttc=ttc, c=c, progress_raw_m=prog, collision_step=col.step,
-               ttc_step=ttc_step, collision_agent=col.agent, dac_step=dac_step, tlc=nan, lk=nan, hc=nan)
+               ttc_step=ttc_step, collision_agent=col.agent, ttc_agent=ttc_agent, dac_step=dac_step, tlc=nan, lk=nan,
+               hc=nan)
     if not v2:
         out["multiplier"] = col.nc * dac
     else:

@@ -34,7 +34,8 @@ class Labels:
     """Per-candidate labels, arrays of shape (K,) in candidate order.
 
     ``collision_step``/``ttc_step``/``dac_step`` are the first 0.1 s step of an at-fault collision / TTC violation /
-    off-road corner (inf = none); ``collision_agent`` indexes the scene's agents (-1 = none). In v1 mode ``tlc``,
+    off-road corner (inf = none); ``collision_agent`` / ``ttc_agent`` index the scene's agents involved in that
+    collision / TTC violation (-1 = none). In v1 mode ``tlc``,
     ``lk``, ``hc`` are NaN and ``epdms`` equals ``pdms``; in v2 mode ``pdms`` is EPDMS without EC (= ``epdms``).
     ``timings_s`` holds the wall time per stage of the call that produced them.
     """
@@ -56,6 +57,7 @@ class Labels:
     lk: np.ndarray
     hc: np.ndarray
     epdms: np.ndarray
+    ttc_agent: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     timings_s: dict = field(default_factory=dict, compare=False)
 
     def matrix(self, dtype=np.float32) -> np.ndarray:
@@ -66,6 +68,10 @@ class Labels:
     def __len__(self) -> int:
         return int(self.nc.shape[0])
 
+
+# Version of the labeler's rules and outputs: part of the label and mine stages' unit keys, so that artifacts made by
+# an older labeler are recomputed, not resumed. 2: the EP reference is NAVSIM's PDM-Closed; TTC reports its agent.
+LABELER_VERSION: Final[int] = 2
 
 # Columns as the NAVSIM leaderboard reports them, and the pass/fail factors (value 1 = pass).
 REPORT_COLUMNS: Final[tuple[str, ...]] = ("NC", "DAC", "EP", "TTC", "C", "PDMS")

@@ -128,7 +128,8 @@ def score(ctx: SceneContext, candidates: np.ndarray, *, dt_s: float = FUTURE_DT_
     if kk == 0:
         e = np.zeros(0)
         return Labels(mode=ctx.mode, nc=e, dac=e, ddc=e, ep=e, ttc=e, c=e, pdms=e, progress_raw_m=e,
-                      collision_step=e, ttc_step=e, collision_agent=np.zeros(0, np.int64), dac_step=e, tlc=e, lk=e,
+                      collision_step=e, ttc_step=e, collision_agent=np.zeros(0, np.int64),
+                      ttc_agent=np.zeros(0, np.int64), dac_step=e, tlc=e, lk=e,
                       hc=e, epdms=e)
     times = np.concatenate([[0.0], candidate_times_s(tt, dt_s)])
     # Bounded memory for any K: candidates go through simulation and evaluation in chunks (each >= 64 rows when K
@@ -142,7 +143,8 @@ def score(ctx: SceneContext, candidates: np.ndarray, *, dt_s: float = FUTURE_DT_
     timings["total"] = time.perf_counter() - t0
     return Labels(mode=ctx.mode, nc=ev["nc"], dac=ev["dac"], ddc=ev["ddc"], ep=agg["ep"], ttc=ev["ttc"], c=ev["c"],
                   pdms=agg["pdms"], progress_raw_m=ev["progress_raw_m"], collision_step=ev["collision_step"],
-                  ttc_step=ev["ttc_step"], collision_agent=ev["collision_agent"], dac_step=ev["dac_step"],
+                  ttc_step=ev["ttc_step"], collision_agent=ev["collision_agent"], ttc_agent=ev["ttc_agent"],
+                  dac_step=ev["dac_step"],
                   tlc=ev["tlc"], lk=ev["lk"], hc=ev["hc"], epdms=agg["epdms"], timings_s=timings)
 
 
@@ -220,6 +222,7 @@ def _write_npz(path: Path, labels: Labels) -> None:
 
     data = {k: getattr(labels, k) for k in SCORE_FILE_KEYS}
     data["collision_agent"] = labels.collision_agent
+    data["ttc_agent"] = labels.ttc_agent
     data["dac_step"] = labels.dac_step
     if labels.mode == "v2":
         for k in ("tlc", "lk", "hc", "epdms"):

@@ -83,12 +83,13 @@ def boxes_overlap(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return hit
 
 
-def infer_ttc_agent(scene: Scene, state: np.ndarray, step: int) -> tuple[int, int]:
-    """The agent a TTC violation at ``step`` is about, found geometrically (the labeler does not report it): the
-    simulated ego box at ``step`` projected along its heading by speed × 0, 0.3, 0.6, 0.9 s (NAVSIM's TTC rule) is
-    tested against the agents at frame ``step + offset``; the first offset with an overlap gives the agent (the
-    nearest of several). Without any overlap, the agent nearest the ego box at ``step``. Returns (agent slot, the
-    0.1 s frame of the overlap); (-1, step) when there is no agent."""
+def infer_ttc_agent(scene: Scene, state: np.ndarray, step: int, only: int | None = None) -> tuple[int, int]:
+    """The agent a TTC violation at ``step`` is about, found geometrically (for negatives mined before the labeler
+    reported ``ttc_agent``), and the frame of the contact: the simulated ego box at ``step`` projected along its
+    heading by speed × 0, 0.3, 0.6, 0.9 s (NAVSIM's TTC rule) is tested against the agents at frame
+    ``step + offset``; the first offset with an overlap gives the agent (the nearest of several). Without any
+    overlap, the agent nearest the ego box at ``step``. ``only``: test that agent slot only (the labeler's agent:
+    this finds its frame). Returns (agent slot, the 0.1 s frame of the overlap); (-1, step) when there is none."""
     w, ego = scene.world, scene.ego_spec
     st, va = np.asarray(w.agent_states, np.float64), np.asarray(w.agent_valid, bool)
     if st.shape[1] == 0:
@@ -106,6 +107,8 @@ def infer_ttc_agent(scene: Scene, state: np.ndarray, step: int) -> tuple[int, in
         c = centre + speed * off * _SIM_DT_S * d
         ego_box = _corners(c[0:1], c[1:2], np.array([yaw]), np.array([ego.length_m]), np.array([ego.width_m]))
         ok = va[f] & ~pad
+        if only is not None:
+            ok &= np.arange(len(ok)) == only
         a = st[f]
         boxes = _corners(a[:, SceneAgentCol.CX], a[:, SceneAgentCol.CY], a[:, SceneAgentCol.YAW],
                          a[:, SceneAgentCol.LENGTH], a[:, SceneAgentCol.WIDTH])
@@ -114,6 +117,8 @@ def infer_ttc_agent(scene: Scene, state: np.ndarray, step: int) -> tuple[int, in
             dist = np.hypot(a[:, SceneAgentCol.CX] - c[0], a[:, SceneAgentCol.CY] - c[1])
             return int(np.flatnonzero(hit)[np.argmin(dist[hit])]), f
     f = min(step, st.shape[0] - 1)
+    if only is not None:
+        return only, step
     ok = va[f] & ~pad
     if not ok.any():
         return -1, step
@@ -130,7 +135,8 @@ class Failures:
         states: (H, 41, 11) simulated states (:func:`simulated_states`).
         expert_states: (41, 11) the expert's simulated states.
         step: (H,) int, the 0.1 s step of the first failure (-1: no step, e.g. pdms_drop).
-        agent: (H,) int, agent slot involved (-1 none): the labeler's collision agent, inferred for TTC.
+        agent: (H,) int, agent slot involved (-1 none): the labeler's collision / TTC agent (inferred only for TTC
+            negatives mined before the labeler reported one).
         agent_frame: (H,) int, the 0.1 s frame at which that agent is involved (the step; for TTC the frame of the
             projected-box overlap, step + 0..9).
         inferred: (H,) bool, the agent was found geometrically (:func:`infer_ttc_agent`), not by the labeler.
@@ -161,10 +167,11 @@ def analyse_failures(scene: Scene, rec: dict[str, np.ndarray]) -> Failures:
         kind = str(rec["failure"][i])
         if np.isfinite(t) and kind in _FAILURE_STEP_KIND:
             step[i] = int(np.clip(round(t / _SIM_DT_S), 0, states.shape[1] - 1))
-        if kind == "ttc" or (kind == "collision" and agent[i] < 0 and step[i] >= 0):
-            if step[i] >= 0:
-                agent[i], frame[i] = infer_ttc_agent(scene, states[i], int(step[i]))
-                inferred[i] = agent[i] >= 0
+        if kind == "ttc" and step[i] >= 0 and agent[i] >= 0:  # the labeler's agent; find its contact frame
+            frame[i] = infer_ttc_agent(scene, states[i], int(step[i]), only=int(agent[i]))[1]
+        elif (kind == "ttc" or kind == "collision") and agent[i] < 0 and step[i] >= 0:
+            agent[i], frame[i] = infer_ttc_agent(scene, states[i], int(step[i]))
+            inferred[i] = agent[i] >= 0
         if frame[i] < 0:
             frame[i] = step[i]
     ids = tuple(str(rec["agent_id"][i]) if not inferred[i] and str(rec["agent_id"][i])

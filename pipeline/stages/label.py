@@ -45,6 +45,7 @@ from pipeline.formats.labels import (
 )
 from pipeline.formats.shard import ShardEntry, ShardReader, iter_shard, list_shards
 from pipeline.pdm import LabelCol, label_scenes
+from pipeline.pdm.labels import LABELER_VERSION
 from pipeline.stages.runner import Outputs, StageResult, Unit, run_stage, stage_output, write_stage_manifest
 from pipeline.types import PACIFICA, Scene
 
@@ -350,7 +351,8 @@ def _finish(out_dir: Path, shard_dir: Path, cfg: LabelStageConfig, result: Stage
     write_stage_manifest(
         out_dir, "label", result, config=manifest_config(cfg),
         inputs={str(traj_path): traj_sha} | {e["shard"]: e["shard_sha256"] for e in entries}, counts=counts,
-        extra={"label_format_version": LABEL_FORMAT_VERSION, "columns": [c.name for c in LabelCol],
+        extra={"label_format_version": LABEL_FORMAT_VERSION, "labeler_version": LABELER_VERSION,
+               "columns": [c.name for c in LabelCol],
                "dtype": "float16", "candidates_kind": kind, "vocab": str(traj_path), "vocab_sha256": traj_sha,
                "vocab_shape": list(traj_shape), "shard_dir": str(shard_dir),
                "shard_manifest_counts": src.get("counts", {}), "shards": entries} | extra,
@@ -372,7 +374,8 @@ def run_label(shard_dir: str | Path, vocab: str | Path, out_dir: str | Path, cfg
                           inputs=(("shard", str(s.path)), ("vocab", str(vocab))),
                           params=_Params(s, hashes[rel], vocab, cfg.mode, cfg.ego), key_extra={"split": s.split}))
     with stage_output(out_dir, "label"):
-        result = run_stage("label", out_dir, units, _label_one, config={"mode": cfg.mode, "ego": cfg.ego},
+        result = run_stage("label", out_dir, units, _label_one, config={"mode": cfg.mode, "ego": cfg.ego,
+                                                                      "labeler_version": LABELER_VERSION},
                            format_version=LABEL_FORMAT_VERSION, workers=cfg.workers, backend=cfg.backend,
                            force=cfg.force, unit_word="shard")
         counts, pdms = _finish(out_dir, shard_dir, cfg, result, vocab, vocab_sha, traj.shape, len(shards),
@@ -437,7 +440,8 @@ def run_label_candidates(shard_dir: str | Path, candidates: str | Path, out_dir:
                 key_extra={"split": s.split, "scene_ids": [s.scene_ids[i] for i in r]}))
         sets.check_unchanged()
         result = run_stage("label", out_dir, units, _label_candidates_one,
-                           config={"mode": cfg.mode, "ego": cfg.ego, "candidates_kind": "per_scene"},
+                           config={"mode": cfg.mode, "ego": cfg.ego, "candidates_kind": "per_scene",
+                                   "labeler_version": LABELER_VERSION},
                            format_version=LABEL_FORMAT_VERSION, workers=cfg.workers, backend=cfg.backend,
                            force=cfg.force, unit_word="shard")
         n_total = sum(s.num_scenes for s in shards)

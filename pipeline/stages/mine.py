@@ -24,6 +24,7 @@ from pipeline.formats.negatives import MINE_FORMAT_VERSION, NEG_ARRAYS, pack_neg
 from pipeline.formats.shard import ShardEntry, iter_shard, list_shards
 from pipeline.mining import FAILURE_NAMES, MineConfig, bank_handle, bank_sha, mine_scene, retrieve_for_scenes
 from pipeline.pdm import LabelCol
+from pipeline.pdm.labels import LABELER_VERSION
 from pipeline.stages.label import check_shard_hash, shard_hashes
 from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
 
@@ -86,7 +87,8 @@ def run_mine(shard_dir: str | Path, bank_dir: str | Path, out_dir: str | Path, c
                           params=_Params(s, hashes[str(s.path.relative_to(shard_dir))], bank_dir, cfg),
                           key_extra={"split": s.split}))
     with stage_output(out_dir, "mine"):
-        result = run_stage("mine", out_dir, units, _mine_one, config=cfg.mining_dict(),
+        result = run_stage("mine", out_dir, units, _mine_one,
+                           config=cfg.mining_dict() | {"labeler_version": LABELER_VERSION},
                            format_version=MINE_FORMAT_VERSION, workers=cfg.workers, backend=cfg.backend,
                            force=cfg.force, unit_word="shard")
         entries = result.summaries
@@ -109,7 +111,8 @@ def run_mine(shard_dir: str | Path, bank_dir: str | Path, out_dir: str | Path, c
             out_dir, "mine", result, config=manifest_config(cfg),
             inputs={str(bank_dir / INFO_FILE): bsha} | {e["shard"]: e["shard_sha256"] for e in entries},
             counts=counts,
-            extra={"mine_format_version": MINE_FORMAT_VERSION, "columns": [c.name for c in LabelCol],
+            extra={"mine_format_version": MINE_FORMAT_VERSION, "labeler_version": LABELER_VERSION,
+                   "columns": [c.name for c in LabelCol],
                    "arrays": NEG_ARRAYS, "failure_kinds": list(FAILURE_NAMES),
                    "shard_dir": str(shard_dir.resolve()), "bank_dir": str(bank_dir.resolve()),
                    "distance_histogram": {"edges_m": distance_edges(cfg).tolist(), "counts": hist},
