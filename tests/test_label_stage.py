@@ -119,3 +119,24 @@ def test_ego_choice_replaces_the_footprint_and_keys_the_units(shard_dir, tmp_pat
     rc = pipe_main(["label", str(shard_dir / "shards"), "--vocab", str(shard_dir / "vocab.npy"), "--out",
                     str(tmp_path / "c"), "--ego", "pacifica"])
     assert rc == 0 and json.loads((tmp_path / "c" / "manifest.json").read_text())["config"]["ego"] == "pacifica"
+
+
+def test_a_new_labeler_version_relabels_instead_of_resuming(shard_dir, tmp_path, monkeypatch):
+    """Labels made by an older labeler are recomputed: the labeler version keys every unit."""
+    import pipeline.stages.label as label_stage
+    from pipeline.pdm.labels import LABELER_VERSION
+
+    out = tmp_path / "labels"
+
+    def keys() -> list[str]:
+        return [json.loads(p.read_text())["key"] for p in sorted(out.rglob("*.done.json"))]
+
+    man = run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
+    assert man["labeler_version"] == LABELER_VERSION
+    first = keys()
+    run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
+    assert keys() == first  # resumed
+    monkeypatch.setattr(label_stage, "LABELER_VERSION", LABELER_VERSION + 1)
+    newer = run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
+    assert newer["labeler_version"] == LABELER_VERSION + 1
+    assert len(keys()) == 2 and not set(keys()) & set(first)  # every shard relabelled under a new key
