@@ -278,18 +278,16 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
                     d[:, boxes.size + k] = np.where(points_in_polygon(ego_c[r], ring), 0.0, d_edges)
                 speeds = np.concatenate([objs.speed[boxes], np.zeros(len(pl.rings))])
                 yaws = np.concatenate([objs.yaw[boxes], np.zeros(len(pl.rings))])
-                for j, row in enumerate(r):
-                    cur = prog[row, t - 1]
-                    ahead = np.flatnonzero(obj_prog > cur)
-                    if ahead.size:
-                        k = int(ahead[int(np.argmin(d[j, ahead]))])
-                        v_lead = 0.0
-                        if speeds[k] > 0:  # agents only; static objects and red lights stand still
-                            rel = yaws[k] - ego_poses[row, 2]
-                            v_lead = speeds[k] * np.cos(np.arctan2(np.sin(rel), np.cos(rel)))
-                        lead[row, t] = (cur + d[j, k], v_lead, 0.0)
-                    else:
-                        lead[row, t] = free[i]
+                # per proposal: the nearest object whose centroid is ahead of its last progress (first on ties)
+                cur = prog[r, t - 1]
+                ahead = obj_prog[None, :] > cur[:, None]
+                k = np.argmin(np.where(ahead, d, np.inf), axis=1)
+                any_ahead = ahead.any(axis=1)
+                rel = yaws[k] - ego_poses[r, 2]
+                moving = speeds[k] > 0  # agents only; static objects and red lights stand still
+                v_lead = np.where(moving, speeds[k] * np.cos(np.arctan2(np.sin(rel), np.cos(rel))), 0.0)
+                lead[r, t] = np.where(any_ahead[:, None],
+                                      np.stack([cur + d[np.arange(n), k], v_lead, np.zeros(n)], -1), free[i])
         x, v = prog[:, t - 1], vel[:, t - 1]
         x_lead, v_lead, l_rear = lead[:, t, 0], lead[:, t, 1], lead[:, t, 2]
         s_star = g0 + v * hw + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
