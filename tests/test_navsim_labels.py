@@ -209,3 +209,24 @@ def test_sidecar_errors_are_one_line(pipeline_out: Path, tmp_path: Path) -> None
     (tmp_path / "y.navsim.json").write_text("{not json")
     with pytest.raises(SidecarError, match="unreadable sidecar"):
         read_navsim_sidecar(tmp_path / "y.navsim.json")
+
+
+def test_label_candidates_cli_on_navsim_tokens(pipeline_out: Path, fx: Path, tmp_path: Path) -> None:
+    """The user path: NAVSIM's candidates keyed by NAVSIM token through `label --candidates` give NAVSIM's labels
+    (the table stores float16, so EP / PDMS agree to its rounding)."""
+    from pipeline.cli import main
+    from pipeline.formats.labels import LabelTable
+    from pipeline.pdm import LabelCol
+
+    tokens = json.loads((fx / "manifest.json").read_text())["tokens"]
+    res = {t: dict(np.load(fx / "results" / f"{t}.npz", allow_pickle=False)) for t in tokens}
+    np.savez(tmp_path / "proposals.npz", **{t: r["candidates"] for t, r in res.items()})
+    assert main(["label", str(pipeline_out / "shards"), "--candidates", str(tmp_path / "proposals.npz"),
+                 "--out", str(tmp_path / "labels")]) == 0
+    table = LabelTable(tmp_path / "labels")
+    for t, r in res.items():
+        lab = table.candidate_labels(t).astype(np.float64)
+        for col in ("NC", "DAC", "DDC", "TTC", "C"):
+            np.testing.assert_array_equal(lab[:, LabelCol[col]], r[col], err_msg=f"{t} {col}")
+        for col in ("EP", "PDMS"):
+            np.testing.assert_allclose(lab[:, LabelCol[col]], r[col], atol=1e-3, err_msg=f"{t} {col}")

@@ -52,7 +52,9 @@ from pipeline.types import PACIFICA, Scene
 EgoChoice = Literal["log", "pacifica"]
 
 MAX_REACH_M = 1e4  # poses farther than this from t0 are not in a t0 rear-axle frame in metres
-MAX_HEADING_RAD = 2 * math.pi  # |heading| in the t0 frame; more means degrees or another frame
+# |heading| in the t0 frame: unwrapped headings of tight constant-curvature candidates pass 2π (NAVSIM's own
+# candidate sets reach 7.2 rad); four turns in 4 s is no trajectory, so more means degrees or another frame
+MAX_HEADING_RAD = 8 * math.pi
 SHOW_UNMATCHED = 5  # unmatched candidate keys named in messages (the manifest keeps the first 20)
 
 
@@ -95,7 +97,7 @@ def pose_problem(arr: Any, num_poses: int | None = None) -> str | None:
         return f"poses reach {reach:.3g} m from t0 (expected poses in the t0 rear-axle frame, metres)"
     turn = float(np.abs(arr[..., 2]).max())
     if turn > MAX_HEADING_RAD:
-        return (f"headings reach {turn:.3g} (expected radians in the t0 rear-axle frame, |heading| <= 2π; "
+        return (f"headings reach {turn:.3g} (expected radians in the t0 rear-axle frame, |heading| <= 8π; "
                 "degrees?)")
     return None
 
