@@ -5,7 +5,7 @@ Run: ``python benchmarks/label_throughput.py`` (a few minutes). For every scene 
 ``intersection`` (``pipeline.sources.synth`` 4-way junction), and each real Argoverse 2 log in ``../shared/data/av2``
 (3 scenes each) -- and every K (default 512, 4096, 16384; one vocabulary of constant-curvature/acceleration
 trajectories for every scene, as the label stage) it prints seconds per scene split into context (``build_context``:
-map, agents, centerline, PDM-Closed-style reference planning; the reference's own simulation and scoring ride along
+map, agents, centerline, PDM-Closed reference planning; the reference's own simulation and scoring ride along
 with the first ``score`` call) / simulation / map / collision (NC) / TTC / aggregation (comfort, progress
 normalisation, everything else), the total, candidates/s and the peak traced memory (tracemalloc, context +
 scoring). Times are process CPU seconds with one BLAS/OpenMP thread

@@ -2,7 +2,7 @@
 
 Modules, in dependency order (no cycles): ``simulate`` / ``geometry`` / ``collision`` / ``metrics`` (pure array
 code) ← ``context`` (per-scene precomputation) ← ``evaluate`` (factors of simulated states) ← ``reference``
-(PDM-Closed-style EP reference) ← ``score`` (public entry points); ``labels`` holds the column schema.
+(NAVSIM's PDM-Closed, the EP reference) ← ``score`` (public entry points); ``labels`` holds the column schema.
 """
 
 from pipeline.pdm.context import ReferenceInfo, SceneContext

@@ -54,7 +54,7 @@ class ReferenceInfo:
 @dataclass
 class PendingReference:
     """The scene's EP reference before it is simulated and scored: ``poses`` (R, 41, 3) are its rear-axle poses at
-    0..4 s (the given reference resampled, R = 1, or the 15 PDM-Closed-style proposals). The first
+    0..4 s (the given reference resampled, or PDM-Closed's chosen proposal; R = 1). The first
     :func:`pipeline.pdm.score.score` call simulates and scores them in one batch with its candidates (same values as
     alone: see there); reading :attr:`SceneContext.reference` first does it alone with ``solve``."""
 

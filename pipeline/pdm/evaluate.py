@@ -1,6 +1,6 @@
 """Evaluate simulated ego states against a scene context: every factor but EP's normalisation, then aggregation.
 
-Both the scorer (:mod:`pipeline.pdm.score`) and the PDM-Closed-style reference planner (:mod:`pipeline.pdm.reference`)
+Both the scorer (:mod:`pipeline.pdm.score`) and the PDM-Closed reference planner (:mod:`pipeline.pdm.reference`)
 evaluate through here, which keeps the dependency order ``context`` ← ``evaluate`` ← ``reference`` ← ``score``.
 """
 

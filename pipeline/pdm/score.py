@@ -188,7 +188,7 @@ def score_scene_file(scene_npz: Path, candidates: np.ndarray | None = None, mode
     """Score a plain-array scene file (the golden ``straight_scene.npz`` format, docs/labels.md).
 
     ``candidates`` None: the file's ``candidates`` key. The reference is the file's ``ref_poses``/``ref_times`` when
-    present, else the built-in PDM-Closed-style planner. Writes one array per label (``SCORE_FILE_KEYS``, plus
+    present, else PDM-Closed (:mod:`pipeline.pdm.reference`). Writes one array per label (``SCORE_FILE_KEYS``, plus
     ``collision_agent``/``dac_step`` and, in v2, ``tlc``/``lk``/``hc``/``epdms``) to ``out_npz`` when given.
     """
     scene_npz = Path(scene_npz)
