@@ -283,7 +283,9 @@ def bank_handle(bank_dir: Path, distance: str) -> BankHandle:
         b = load_bank(bank_dir)
         h = BankHandle(poses=b.poses, log_id=np.asarray(b.meta["log_id"]).astype(str),
                         scene_id=np.asarray(b.meta["scene_id"]).astype(str),
-                        t0_ns=scene_t0_ns(b.meta["scene_id"]), kind=np.asarray(b.meta["kind"], np.int8),
+                        t0_ns=(np.asarray(b.meta["t0_ns"], np.int64) if "t0_ns" in b.meta
+                               else scene_t0_ns(b.meta["scene_id"])),  # banks built before t0_ns was stored
+                        kind=np.asarray(b.meta["kind"], np.int8),
                         retriever=Retriever(b.poses, distance=distance), sha=sha)
         _BANKS.clear()  # one bank per process at a time
         _BANKS[key] = h

@@ -230,3 +230,29 @@ def test_label_candidates_cli_on_navsim_tokens(pipeline_out: Path, fx: Path, tmp
             np.testing.assert_array_equal(lab[:, LabelCol[col]], r[col], err_msg=f"{t} {col}")
         for col in ("EP", "PDMS"):
             np.testing.assert_allclose(lab[:, LabelCol[col]], r[col], atol=1e-3, err_msg=f"{t} {col}")
+
+
+def test_bank_mining_and_gallery_on_navsim_token_scenes(pipeline_out: Path, tmp_path: Path) -> None:
+    """Scene ids that are NAVSIM tokens (no <log>__<t0_ns>): the bank keeps each expert's t0 (what mining's
+    same-drive exclusion reads), and the gallery groups scenes by their real log."""
+    from bank.io import load_bank
+    from pipeline.cli import main
+    from pipeline.formats.negatives import NegativeTable
+    from pipeline.mining import bank_handle
+    from pipeline.stages.inspect import InspectConfig, _choose_scenes, _Scenes
+
+    shards = pipeline_out / "shards"
+    assert main(["build-bank", str(shards), "--out", str(tmp_path / "bank"), "--vocab-sizes", "4", "--split", "",
+                 "--mirrored"]) == 0
+    bank = load_bank(tmp_path / "bank")
+    ds = SceneDataset(shards)
+    t0 = {ds[i].obs.scene_id: ds[i].obs.t0_ns for i in range(len(ds))}
+    meta_t0 = dict(zip(bank.meta["scene_id"].astype(str).tolist(), bank.meta["t0_ns"].tolist()))
+    assert meta_t0 == t0 and len(bank.meta["t0_ns"]) == 2 * len(t0)  # experts and their mirrored copies
+    assert np.array_equal(bank_handle(tmp_path / "bank", "ade").t0_ns, bank.meta["t0_ns"])
+    assert main(["mine", str(shards), "--bank", str(tmp_path / "bank"), "--out", str(tmp_path / "neg"),
+                 "--split", ""]) in (0, 1)
+    table = NegativeTable(tmp_path / "neg")
+    scenes = _Scenes(table)
+    assert {scenes.log_t0(sid)[0] for sid in table.scene_ids} == {LOG}
+    assert set(_choose_scenes(table, InspectConfig(max_scenes=3), scenes.log_t0)) <= set(t0)

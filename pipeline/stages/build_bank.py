@@ -45,7 +45,7 @@ class BuildBankConfig:
 
 def collect_experts(shard_dirs: list[Path], split: str | None) -> tuple[np.ndarray, dict[str, np.ndarray]]:
     """(N, 40, 3) expert futures at 10 Hz and their provenance metadata, in shard order."""
-    poses, log_ids, scene_ids, speeds, commands = [], [], [], [], []
+    poses, log_ids, scene_ids, t0s, speeds, commands = [], [], [], [], [], []
     for d in shard_dirs:
         ds = SceneDataset(d, split)
         for i in progress(range(len(ds)), total=len(ds), desc=f"collect {d.name}", unit="scene"):
@@ -53,6 +53,7 @@ def collect_experts(shard_dirs: list[Path], split: str | None) -> tuple[np.ndarr
             poses.append(s.expert_future_10hz)
             log_ids.append(s.obs.log_id)
             scene_ids.append(s.obs.scene_id)
+            t0s.append(int(s.obs.t0_ns))
             speeds.append(float(np.hypot(s.obs.ego_status[EgoStatusCol.VX], s.obs.ego_status[EgoStatusCol.VY])))
             commands.append(s.obs.driving_command)
         ds.close()
@@ -60,6 +61,7 @@ def collect_experts(shard_dirs: list[Path], split: str | None) -> tuple[np.ndarr
     meta = {
         "log_id": np.array(log_ids, dtype=str) if n else np.zeros(0, "<U1"),
         "scene_id": np.array(scene_ids, dtype=str) if n else np.zeros(0, "<U1"),
+        "t0_ns": np.array(t0s, np.int64),  # mining's same-drive exclusion (scene ids need not hold t0: NAVSIM's)
         "speed_mps": np.array(speeds, np.float32),
         "command": np.array(commands, np.int8),
         "kind": np.zeros(n, np.int8),
@@ -68,7 +70,7 @@ def collect_experts(shard_dirs: list[Path], split: str | None) -> tuple[np.ndarr
     return (np.stack(poses).astype(np.float32) if n else np.zeros((0, 40, 3), np.float32)), meta
 
 
-BANK_STAGE_VERSION = 1
+BANK_STAGE_VERSION = 2  # 2: t0_ns in the metadata
 
 
 @dataclass(frozen=True)

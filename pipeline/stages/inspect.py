@@ -15,6 +15,7 @@ The scenes come from the shard directory recorded in the negatives manifest (``s
 from __future__ import annotations
 
 import html
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
@@ -97,6 +98,11 @@ class _Scenes:
         self._cameras: dict[str, CameraInfo | None] = {}
         self._logs_left: list[tuple[Path, str]] | None = None
 
+    def log_t0(self, scene_id: str) -> tuple[str, int]:
+        """(log id, t0 ns) of a scene, from its shard (scene ids need not hold them: NAVSIM's are tokens)."""
+        obs = self.ds.observation(self.index[scene_id]) if scene_id in self.index else None
+        return (obs.log_id, int(obs.t0_ns)) if obs is not None else _scene_log_t0(scene_id)
+
     def get(self, scene_id: str) -> Scene:
         if scene_id not in self.index:
             raise KeyError(f"scene {scene_id!r} is not in {self.ds.shard_dir}")
@@ -167,11 +173,12 @@ def _scene_log_t0(scene_id: str) -> tuple[str, int]:
     return (log, int(t0)) if sep and t0.isdigit() else (scene_id, 0)
 
 
-def _log_order(by_kind: dict[str, list[str]], limit: int) -> list[str]:
+def _log_order(by_kind: dict[str, list[str]], limit: int,
+               log_t0: Callable[[str], tuple[str, int]] = _scene_log_t0) -> list[str]:
     """One log's scenes with negatives: the dominant kinds in turn, each time the scene of that kind farthest in time
     from every scene already taken in this log (the first: the kind's middle t0), so that neither one kind nor
     neighbouring t0s (near-duplicates) fill the gallery."""
-    queues = {k: sorted(v, key=lambda x: _scene_log_t0(x)[1]) for k, v in sorted(by_kind.items())}
+    queues = {k: sorted(v, key=lambda x: log_t0(x)[1]) for k, v in sorted(by_kind.items())}
     taken_t: list[int] = []
     out: list[str] = []
     while len(out) < limit and any(queues.values()):
@@ -179,7 +186,7 @@ def _log_order(by_kind: dict[str, list[str]], limit: int) -> list[str]:
             q = queues[kind]
             if not q or len(out) >= limit:
                 continue
-            t = np.array([_scene_log_t0(x)[1] for x in q], np.float64)
+            t = np.array([log_t0(x)[1] for x in q], np.float64)
             if taken_t:
                 j = int(np.argmax(np.min(np.abs(t[:, None] - np.array(taken_t, np.float64)[None]), axis=1)))
             else:
@@ -189,14 +196,16 @@ def _log_order(by_kind: dict[str, list[str]], limit: int) -> list[str]:
     return out
 
 
-def _choose_scenes(table: NegativeTable, cfg: InspectConfig) -> list[str]:
+def _choose_scenes(table: NegativeTable, cfg: InspectConfig,
+                   log_t0: Callable[[str], tuple[str, int]] = _scene_log_t0) -> list[str]:
     """Scenes with negatives first, spread over logs, failure kinds and time: round-robin over logs, each log's
-    scenes in :func:`_log_order`; then the scenes without negatives (spread in time, round-robin over logs)."""
+    scenes in :func:`_log_order`; then the scenes without negatives (spread in time, round-robin over logs).
+    ``log_t0``: a scene's (log id, t0 ns) (default: parsed from ``<log>__<t0_ns>`` ids)."""
     groups: dict[str, dict[str, list[str]]] = {}
     without: dict[str, list[str]] = {}
     for sid in table.scene_ids:
         kinds = np.asarray(table.record(sid)["failure"]).astype(str)
-        log, _ = _scene_log_t0(sid)
+        log, _ = log_t0(sid)
         if len(kinds):
             names, counts = np.unique(kinds, return_counts=True)
             groups.setdefault(log, {}).setdefault(str(names[np.argmax(counts)]), []).append(sid)
@@ -204,9 +213,9 @@ def _choose_scenes(table: NegativeTable, cfg: InspectConfig) -> list[str]:
             without.setdefault(log, []).append(sid)
 
     def spread(ids: list[str]) -> list[str]:
-        return [ids[i] for i in _spread_order([_scene_log_t0(x)[1] for x in ids])]
+        return [ids[i] for i in _spread_order([log_t0(x)[1] for x in ids])]
 
-    with_neg = _round_robin([_log_order(kinds, cfg.max_scenes) for _, kinds in sorted(groups.items())])
+    with_neg = _round_robin([_log_order(kinds, cfg.max_scenes, log_t0) for _, kinds in sorted(groups.items())])
     rest = [] if cfg.only_with_negatives else _round_robin([spread(v) for _, v in sorted(without.items())])
     return (with_neg + rest)[: cfg.max_scenes]
 
@@ -256,7 +265,7 @@ def _inspect(table: NegativeTable, scenes: _Scenes, neg_dir: Path, out_dir: Path
         eprint(f"inspect: {len(rec['dist_m'])} negatives of {scene} -> {p}")
         return {"scene": scene, "files": [str(p)], "negatives": int(len(rec["dist_m"]))}
 
-    chosen = _choose_scenes(table, cfg)
+    chosen = _choose_scenes(table, cfg, scenes.log_t0)
     files: list[str] = []
     cards = []
     for sid in progress(chosen, total=len(chosen), desc="inspect", unit="scene"):
