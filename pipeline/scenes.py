@@ -24,6 +24,7 @@ from pipeline.geometry import (
 )
 from pipeline.types import (
     AGENT_FRAMES,
+    AGENT_TYPES,
     CAMERA_OFFSETS_S,
     FUTURE_CAMERA_OFFSET_S,
     FUTURE_DT_S,
@@ -38,7 +39,6 @@ from pipeline.types import (
     PlainScene,
     Scene,
 )
-from pipeline.types import AGENT_TYPES as AGENT_TYPES_NAVSIM
 
 NS = 1_000_000_000
 
@@ -391,7 +391,7 @@ def _agents_navsim(tab: _LogTables, t0: float, tol_s: float = 1e-3) -> tuple[np.
     key_t = np.arange(len(idx), dtype=float) * 0.5
     frame_t = np.arange(AGENT_FRAMES, dtype=float) * LOG_DT_S
     st, va = tab.track_state[idx], tab.track_valid[idx]
-    static = ~np.isin(tab.track_types, AGENT_TYPES_NAVSIM)
+    static = ~np.isin(tab.track_types, AGENT_TYPES)
     for n in np.flatnonzero(va.any(axis=0)):
         ks = np.flatnonzero(va[:, n])
         first = st[ks[0], n]
