@@ -256,3 +256,16 @@ def test_bank_mining_and_gallery_on_navsim_token_scenes(pipeline_out: Path, tmp_
     scenes = _Scenes(table)
     assert {scenes.log_t0(sid)[0] for sid in table.scene_ids} == {LOG}
     assert set(_choose_scenes(table, InspectConfig(max_scenes=3), scenes.log_t0)) <= set(t0)
+
+
+@pytest.mark.parametrize("drop", [[0], [1], [0, 1]], ids=["ego_block_missing", "link_missing", "both"])
+def test_route_correction_repairs_a_broken_route(fx: Path, drop: list[int]) -> None:
+    """NAVSIM's route correction: an ego starting off-route is linked back by the backward BFS, a missing link
+    between consecutive route roadblocks is inserted by the forward BFS; both give back the full route."""
+    man = json.loads((fx / "manifest.json").read_text())
+    data = load_nuplan_map(fx / "maps", man["location"]).read(None)
+    pose = np.load(fx / "results" / f"{man['tokens'][0]}.npz", allow_pickle=False)["ego_state_rear_axle"]
+    broken = [r for i, r in enumerate(man["route"]) if i not in drop]
+    assert list(plan_route(data, pose, broken).roadblock_ids) == man["route"]
+    with pytest.raises(ValueError, match="none of the route roadblocks"):
+        plan_route(data, pose, ["999999"])

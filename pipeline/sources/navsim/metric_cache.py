@@ -37,7 +37,7 @@ from pipeline.pdm.geometry import ego_footprint, point_segment_distances, polygo
 from pipeline.sources.navsim.nuplan_map import MapLane, MapRoadblock, NuPlanMapData
 from pipeline.types import PACIFICA, EgoSpec
 
-__all__ = ["RoutePlan", "discrete_path", "plan_route", "red_light_lane_ids"]
+__all__ = ["RoutePlan", "discrete_path", "plan_route"]
 
 PROXIMAL_RADIUS_M: Final[float] = 1.0
 HEADING_THRESH_RAD: Final[float] = np.pi / 4
@@ -344,9 +344,3 @@ def plan_route(data: NuPlanMapData, rear_axle_pose: np.ndarray, roadblock_ids: S
     return RoutePlan(roadblock_ids=tuple(route), route_lane_ids=tuple(lanes), start_lane_id=start,
                      lane_path=tuple(lane_path), centerline=centerline,
                      speed_limit_mps=g.lanes[start].speed_limit_mps)
-
-
-def red_light_lane_ids(traffic_lights: Sequence[Sequence[object]], route_lane_ids: Sequence[str]) -> list[str]:
-    """On-route lane connectors whose light is red (``_get_traffic_light_geometries``), in the frame's order."""
-    on_route = set(route_lane_ids)
-    return [str(lc) for lc, red in traffic_lights if bool(red) and str(lc) in on_route]
