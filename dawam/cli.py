@@ -87,7 +87,7 @@ def _cmd_plan(args: argparse.Namespace) -> int:
         raise IndexError(f"--scene {args.scene}: scene index {i} out of range (split has {len(ds)} scenes, "
                          f"0..{len(ds) - 1}, in {ds.shard_dir})")
     obs = ds.observation(i)
-    inp = batch_inputs([obs], cfg.model.image_hw).to(args.device)
+    inp = batch_inputs([obs], cfg.model.image_hw, cfg.model.camera_crop).to(args.device)
     model.plan(inp, k=args.num_candidates)  # warm-up
     t0 = time.perf_counter()
     reps = 5

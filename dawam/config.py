@@ -53,6 +53,33 @@ class OptimConfig:
             raise ValueError("set max_steps > 0 or epochs > 0")
 
 
+# Scale of ego_status noise per column [vx, vy, ax, ay, yaw_rate] (m/s, m/s, m/s², m/s², rad/s) at augment.ego_noise 1.
+EGO_NOISE_SCALE: tuple[float, float, float, float, float] = (0.5, 0.1, 0.5, 0.5, 0.05)
+
+
+@dataclass(frozen=True, kw_only=True)
+class AugmentConfig:
+    """Training-only augmentation of what the planner sees (off by default); evaluation never augments.
+
+    Regularisers for small models whose scorer overfits (docs/training.md, "Why the paper's selection rule
+    generalises poorly").
+    """
+
+    frame_jitter: float = field_help(
+        "per-sample brightness x U(1-a, 1+a) and per-channel offset U(-a/2, a/2) on the two history frames (the same "
+        "for both; the future frame the target encodes is left alone); 0 = off", default=0.0)
+    ego_noise: float = field_help(
+        "Gaussian noise on ego_status with std ego_noise x (0.5 m/s, 0.1 m/s, 0.5 m/s², 0.5 m/s², 0.05 rad/s) per "
+        "column [vx, vy, ax, ay, yaw_rate]; 0 = off", default=0.0)
+    random_candidates: int = field_help(
+        "extra uniformly drawn vocabulary entries per scene appended to the proposals as scored candidates with "
+        "their labels: the scorer is then supervised on more of the labelled vocabulary than the top N", default=0)
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.frame_jitter < 1.0 or self.ego_noise < 0 or self.random_candidates < 0:
+            raise ValueError("augment: frame_jitter must be in [0, 1), ego_noise and random_candidates >= 0")
+
+
 @dataclass(frozen=True, kw_only=True)
 class TrainConfig:
     """Everything ``dawam train`` needs; the resolved config is stored with every checkpoint."""
@@ -61,6 +88,7 @@ class TrainConfig:
     loss: LossConfig = field(default_factory=LossConfig)
     data: DataConfig = field(default_factory=DataConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     out_dir: str = field_help("run directory (checkpoints, metrics.jsonl, config)", default="runs/dawam")
     seed: int = field_help("the one seed of the run (data order, init, dropout)", default=0)
     precision: Literal["auto", "fp32", "bf16"] = field_help("bf16 autocast on CUDA with auto; fp32 on CPU",

@@ -66,13 +66,15 @@ class PlanningDataset(torch.utils.data.Dataset):
     """
 
     def __init__(self, paths: DataPaths, split: str | None, vocab: np.ndarray, *, image_hw: tuple[int, int],
-                 factors: tuple[str, ...], max_negatives: int = 16, label_mode: str = "v1", cache: bool = False):
+                 factors: tuple[str, ...], max_negatives: int = 16, label_mode: str = "v1", cache: bool = False,
+                 camera_crop: str = "auto"):
         self.paths = paths
         self.scenes = SceneDataset(paths.shards, split)
         if len(self.scenes) == 0:
             raise ValueError(f"{paths.shards}: no scenes in split {split!r}")
         self.vocab = vocab  # (K, 8, 3): labelled online when the label table lacks a scene
         self.image_hw = image_hw
+        self.camera_crop = camera_crop
         self.columns = label_columns(factors)
         self.max_negatives = max_negatives
         self.label_mode = label_mode
@@ -118,9 +120,10 @@ class PlanningDataset(torch.utils.data.Dataset):
 
     def _load(self, i: int) -> dict[str, torch.Tensor]:
         obs, expert, future_jpeg = self.scenes.targets(i)
-        out = observation_features(obs, self.image_hw)
+        out = observation_features(obs, self.image_hw, self.camera_crop)  # type: ignore[arg-type]
         out["index"] = torch.tensor(i)
-        out["future_frame"] = torch.from_numpy(decode_frame(future_jpeg, self.image_hw, obs.scene_id))
+        out["future_frame"] = torch.from_numpy(decode_frame(future_jpeg, self.image_hw, obs.scene_id,
+                                                                self.camera_crop))  # type: ignore[arg-type]
         out["expert"] = torch.from_numpy(np.asarray(expert, np.float32))
         out["vocab_labels"] = torch.from_numpy(self.vocab_labels(i, obs.scene_id).astype(np.float32))
         h = self.max_negatives

@@ -31,18 +31,58 @@ class DemoScale:
     max_negatives: int
     image_wh: tuple[int, int]
     eval_scenes: int | None
+    val_max_scenes: int = 0  # 0: validate on every scene of the (stratified) validation split
 
 
 SCALES: dict[str, DemoScale] = {
     # ci: the smallest run that exercises every stage (the test suite runs it)
     "ci": DemoScale(logs=4, duration_s=10.0, val_logs=1, test_logs=1, vocab=48, train_steps=12, batch_size=4,
                     max_negatives=4, image_wh=(256, 128), eval_scenes=None),
-    # tiny: the test split is the last 8 logs, one of each synthetic scenario type; val the 4 before
-    "tiny": DemoScale(logs=32, duration_s=20.0, val_logs=4, test_logs=8, vocab=256, train_steps=600,
+    # tiny: 5 logs of each of the 8 synthetic scenario types; validation and test each hold one log of every type
+    # (stratified_holdout), the 24 others train
+    "tiny": DemoScale(logs=40, duration_s=20.0, val_logs=8, test_logs=8, vocab=256, train_steps=600,
                       batch_size=16, max_negatives=8, image_wh=(512, 256), eval_scenes=None),
     "small": DemoScale(logs=160, duration_s=20.0, val_logs=16, test_logs=16, vocab=1024, train_steps=4000,
                        batch_size=32, max_negatives=16, image_wh=(512, 256), eval_scenes=None),
 }
+
+
+def stratified_holdout(strata: list[str], n_test: int, n_val: int) -> tuple[list[int], list[int]]:
+    """Pick held-out logs stratified over ``strata`` (one key per log, e.g. its scenario type, or
+    ``"source/scenario"`` when logs come from several sources): returns (val indices, test indices).
+
+    Test is filled first, then validation, each round-robin over the strata in order of first appearance, taking the
+    *latest* not yet used log of a stratum. A stratum gives a log only while it keeps at least one log for training;
+    only when that cannot fill the count (fewer logs than strata allow) do the remaining logs of any stratum go. So
+    with ``k`` logs of every type and ``n_test = n_val = number of types``, test and validation each hold exactly
+    one log of every type and training keeps ``k - 2`` of each.
+    """
+    if n_test < 0 or n_val < 0 or n_test + n_val > len(strata):
+        raise ValueError(f"cannot hold out {n_test} test + {n_val} val logs of {len(strata)}")
+    order: list[str] = []
+    pool: dict[str, list[int]] = {}
+    for i, s in enumerate(strata):
+        if s not in pool:
+            order.append(s)
+            pool[s] = []
+        pool[s].append(i)
+
+    def take(n: int) -> list[int]:
+        picked: list[int] = []
+        for keep in (1, 0):  # first keep one training log per stratum, then not
+            while len(picked) < n:
+                grabbed = False
+                for s in order:
+                    if len(picked) < n and len(pool[s]) > keep:
+                        picked.append(pool[s].pop())
+                        grabbed = True
+                if not grabbed:
+                    break
+        return sorted(picked)
+
+    test = take(n_test)
+    val = take(n_val)
+    return val, test
 
 
 def _toml_value(v: Any) -> str:
@@ -95,10 +135,15 @@ def run_demo(out: str | Path, scale: str = "tiny", workers: int = 0, *,
     w = ["--workers", str(workers)] if workers else []
     t_all = time.perf_counter()
 
+    from pipeline.sources.synth import SynthConfig, scenario_for
+
     n = sc.logs
+    synth_cfg = SynthConfig(duration_s=sc.duration_s, image_width=sc.image_wh[0], image_height=sc.image_wh[1])
     names = [f"synth_0_{i:04d}.mcap" for i in range(n)]
-    val = names[n - sc.val_logs - sc.test_logs: n - sc.test_logs]
-    test = names[n - sc.test_logs:]
+    kinds = [scenario_for(0, i, synth_cfg) for i in range(n)]
+    val_i, test_i = stratified_holdout(kinds, sc.test_logs, sc.val_logs)
+    val, test = [names[i] for i in val_i], [names[i] for i in test_i]
+    state["splits"] = {"val": {names[i]: kinds[i] for i in val_i}, "test": {names[i]: kinds[i] for i in test_i}}
     vocab = out / "bank" / f"vocab_{sc.vocab}.npy"
 
     steps: list[tuple[str, list[str], Callable[[list[str]], int]]] = []
@@ -125,7 +170,8 @@ def run_demo(out: str | Path, scale: str = "tiny", workers: int = 0, *,
     write_toml(cfg_dir / "train.toml", {
         "out_dir": str(out / "run"), "val_every": max(1, sc.train_steps // 4),
         "data": {"shards": str(out / "shards"), "vocab": str(vocab), "labels": str(out / "labels"),
-                 "negatives": str(out / "negatives"), "max_negatives": sc.max_negatives},
+                 "negatives": str(out / "negatives"), "max_negatives": sc.max_negatives,
+                 "val_max_scenes": sc.val_max_scenes},
         "optim": {"max_steps": sc.train_steps, "batch_size": sc.batch_size},
     })
     steps.append(("train", ["dawam", "train", "--recipe", "tiny", "--config", str(cfg_dir / "train.toml"),

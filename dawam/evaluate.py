@@ -5,6 +5,7 @@ oracle-best vocabulary entry."""
 from __future__ import annotations
 
 import csv
+import dataclasses
 import io
 import time
 from dataclasses import dataclass, field
@@ -22,6 +23,12 @@ from pipeline.types import FUTURE_DT_S, FUTURE_POSES, EgoStatusCol, Observation
 
 METHODS = ("dawam", "constant_velocity", "expert", "oracle_vocab")
 
+# Opt-in process-wide cache of per-scene PDM contexts (``{(shard dir, scene id, mode): SceneContext}``) for
+# :func:`evaluate` calls that pass no ``context_cache``; None = off. A context depends only on the scene, and building
+# it (PDM-Closed's EP reference above all) is most of an evaluation's time, so a process that evaluates many models on
+# the same scenes (benchmarks/ablation.py) sets it to ``{}``. Scores are unchanged (tests/test_train.py).
+CONTEXT_CACHE: dict[tuple[str, str, str], Any] | None = None
+
 
 def constant_velocity_trajectory(obs: Observation) -> np.ndarray:
     """NAVSIM's constant-velocity baseline: straight ahead at the t0 speed, (8, 3) in the t0 rear-axle frame."""
@@ -30,8 +37,9 @@ def constant_velocity_trajectory(obs: Observation) -> np.ndarray:
     return np.stack([v * t, np.zeros_like(t), np.zeros_like(t)], -1)
 
 
-def batch_inputs(observations: list[Observation], image_hw: tuple[int, int]) -> ModelInput:
-    feats = [observation_features(o, image_hw) for o in observations]
+def batch_inputs(observations: list[Observation], image_hw: tuple[int, int], camera_crop: str = "auto"
+                 ) -> ModelInput:
+    feats = [observation_features(o, image_hw, camera_crop) for o in observations]  # type: ignore[arg-type]
     return ModelInput(frames=torch.stack([f["frames"] for f in feats]),
                       ego_status=torch.stack([f["ego_status"] for f in feats]),
                       command=torch.stack([f["command"] for f in feats]))
@@ -67,15 +75,29 @@ class EvalResult:
 def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | None, vocab: np.ndarray, *,
              image_hw: tuple[int, int], num_candidates: int | None = None, batch_size: int = 16,
              device: str = "cpu", max_scenes: int | None = None, label_table: Any = None, mode: str = "v1",
-             baselines: bool = True) -> EvalResult:
-    """Plan and score every scene of ``split`` (or the first ``max_scenes``)."""
+             baselines: bool = True, camera_crop: str | None = None,
+             selection_rules: dict[str, float] | None = None,
+             context_cache: dict[tuple[str, str, str], Any] | None = None) -> EvalResult:
+    """Plan and score every scene of ``split`` (or the first ``max_scenes``). ``camera_crop`` defaults to the
+    model's ``cfg.camera_crop`` (``"auto"`` without a model).
+
+    ``selection_rules`` ``{name: w}`` plans every scene once per rule, ``argmax ŝ + w log p_proposal`` (w = 0: the
+    paper's rule), each reported as its own method ``name`` instead of ``"dawam"``; the frames are decoded and each
+    scene's PDM context built once for all of them. ``context_cache`` (else :data:`CONTEXT_CACHE`) keeps the
+    contexts for later calls on the same scenes."""
     from pipeline.pdm import build_context, score
 
+    if camera_crop is None:
+        camera_crop = getattr(getattr(model, "cfg", None), "camera_crop", "auto")
+    cache = context_cache if context_cache is not None else CONTEXT_CACHE
     ds = SceneDataset(shard_dir, split)
     n = len(ds) if max_scenes is None else min(len(ds), max_scenes)
     if n == 0:
         raise ValueError(f"{shard_dir}: no scenes in split {split!r}")
-    methods = ("dawam",) if model is not None else ()
+    rules: dict[str, float | None] = {"dawam": None}
+    if selection_rules:
+        rules = dict(selection_rules)
+    methods = tuple(rules) if model is not None else ()
     if baselines:
         methods += METHODS[1:]
     sums = {m: np.zeros(len(REPORT_COLUMNS)) for m in methods}
@@ -85,19 +107,29 @@ def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | 
     for start in range(0, n, batch_size):
         idx = list(range(start, min(n, start + batch_size)))
         scenes = [ds[i] for i in idx]
-        plans = None
+        plans: list[np.ndarray] = []
         if model is not None:
-            inp = batch_inputs([s.obs for s in scenes], image_hw).to(device)
-            t0 = time.perf_counter()
-            out = model.plan(inp, k=num_candidates)
-            plan_time += time.perf_counter() - t0
-            plan_count += len(idx)
-            plans = out.trajectory.float().cpu().numpy()
+            inp = batch_inputs([s.obs for s in scenes], image_hw, camera_crop).to(device)
+            base_cfg = model.cfg
+            try:
+                for w in rules.values():
+                    if w is not None:
+                        model.cfg = dataclasses.replace(base_cfg, plan_prior_weight=w)
+                    t0 = time.perf_counter()
+                    out = model.plan(inp, k=num_candidates)
+                    plan_time += time.perf_counter() - t0
+                    plan_count += len(idx)
+                    plans.append(out.trajectory.float().cpu().numpy())
+            finally:
+                model.cfg = base_cfg
         for b, scene in enumerate(scenes):
-            ctx = build_context(scene.world, ego=scene.ego_spec, mode=mode)
-            trajs = []
-            if plans is not None:
-                trajs.append(plans[b].astype(np.float64))
+            key = (str(Path(shard_dir).resolve()), scene.scene_id, mode)
+            ctx = cache.get(key) if cache is not None else None
+            if ctx is None:
+                ctx = build_context(scene.world, ego=scene.ego_spec, mode=mode)
+                if cache is not None:
+                    cache[key] = ctx
+            trajs = [p[b].astype(np.float64) for p in plans]
             if baselines:
                 trajs.append(constant_velocity_trajectory(scene.obs))
                 trajs.append(np.asarray(scene.expert_future, np.float64))

@@ -53,6 +53,9 @@ class LossConfig:
     unsafe_threshold: float = field_help("a candidate is unsafe when any of NC, DAC, TTC < this", default=0.95)
     unsafe_score_weight: float = field_help("L_score weight of unsafe candidates (authors' stage 2: 4)",
                                             default=1.0)
+    target_smoothing: float = field_help(
+        "label smoothing of the factor and utility targets: t -> (1 - e) t + e / 2 (after the nc_half mapping; "
+        "ranking pairs and the unsafe mask use the raw labels); 0 = off", default=0.0)
     proposal_temperature_m: float = field_help("proposal imitation target softmax(-ADE / T), metres", default=0.5)
     lambda_pred: float = field_help("λ_pred (paper unspecified; authors' code 0.1)", default=0.1)
     lambda_factor: float = field_help("λ_factor", default=1.0)
@@ -69,6 +72,8 @@ class LossConfig:
             raise ValueError("proposal_temperature_m must be > 0")
         if self.hinge_top_k < 2:
             raise ValueError("hinge_top_k must be >= 2")
+        if not 0.0 <= self.target_smoothing < 1.0:
+            raise ValueError("target_smoothing must be in [0, 1)")
 
 
 # ---------------------------------------------------------------------------------------------- matching
@@ -113,8 +118,10 @@ def prediction_loss(pred: torch.Tensor, target: torch.Tensor, has_match: torch.T
 
 
 def factor_loss(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor, continuous: torch.Tensor,
-                weights: torch.Tensor, nc_half: str = "soft") -> tuple[torch.Tensor, torch.Tensor]:
-    """logits, targets (B, N, F); mask (B, N); continuous (F,) bool; weights (F,).
+                weights: torch.Tensor, nc_half: str = "soft", smoothing: float = 0.0
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+    """logits, targets (B, N, F); mask (B, N); continuous (F,) bool; weights (F,); ``smoothing`` e maps every
+    target t to (1 - e) t + e / 2 after the nc_half mapping.
 
     Returns (weighted sum over factors of the per-factor mean over masked candidates, per-factor means (F,)).
     """
@@ -123,6 +130,8 @@ def factor_loss(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor,
         t = torch.where(~continuous & (t > 0) & (t < 1), torch.zeros_like(t), t)
     elif nc_half != "soft":
         raise ValueError(f"unknown nc_half {nc_half!r}")
+    if smoothing > 0:
+        t = (1.0 - smoothing) * t + 0.5 * smoothing
     bce = F.binary_cross_entropy_with_logits(logits, t, reduction="none")
     mse = (torch.sigmoid(logits) - t).square()
     per = torch.where(continuous, mse, bce)
@@ -132,9 +141,12 @@ def factor_loss(logits: torch.Tensor, targets: torch.Tensor, mask: torch.Tensor,
 
 
 def score_loss(scores: torch.Tensor, utility: torch.Tensor, mask: torch.Tensor, kind: str = "bce",
-               weights: torch.Tensor | None = None) -> torch.Tensor:
-    """scores (B, N) logits, utility (B, N) targets in [0, 1] -> weighted mean over masked candidates."""
+               weights: torch.Tensor | None = None, smoothing: float = 0.0) -> torch.Tensor:
+    """scores (B, N) logits, utility (B, N) targets in [0, 1] -> weighted mean over masked candidates
+    (``smoothing`` e: targets (1 - e) u + e / 2)."""
     u = utility.to(scores.dtype)
+    if smoothing > 0:
+        u = (1.0 - smoothing) * u + 0.5 * smoothing
     if kind == "bce":
         per = F.binary_cross_entropy_with_logits(scores, u, reduction="none")
     elif kind == "mse":
@@ -230,12 +242,13 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
     if weights.shape[0] != f:
         raise ValueError(f"factor_weights has {weights.shape[0]} entries for {f} factors {factors}")
     l_factor, per_factor = factor_loss(factor_logits.float(), labels[..., :f].float(), mask, cont, weights.float(),
-                                       cfg.nc_half)
+                                       cfg.nc_half, cfg.target_smoothing)
     terms["factor"] = l_factor if cfg.factor_supervision else zero
 
     unsafe = unsafe_mask(labels, factors, cfg.unsafe_threshold)
     w_score = torch.where(unsafe, torch.full_like(utility, cfg.unsafe_score_weight), torch.ones_like(utility))
-    terms["score"] = score_loss(scores.float(), utility.float(), mask, cfg.score_loss, w_score.float())
+    terms["score"] = score_loss(scores.float(), utility.float(), mask, cfg.score_loss, w_score.float(),
+                                cfg.target_smoothing)
     if cfg.rank_loss == "pairwise_logistic":
         terms["rank"] = pairwise_rank_loss(scores.float(), utility.float(), mask, is_neg,
                                            cfg.hard_negative_pair_weight, cfg.rank_min_gap)

@@ -82,7 +82,7 @@ def plan_pictures(out: Path, pictures_dir: Path, count: int = 4) -> list[str]:
     step = max(1, len(ds) // count)
     for i in list(range(0, len(ds), step))[:count]:
         scene = ds[i]
-        plan = model.plan(batch_inputs([scene.obs], cfg.model.image_hw)).trajectory[0].numpy()
+        plan = model.plan(batch_inputs([scene.obs], cfg.model.image_hw, cfg.model.camera_crop)).trajectory[0].numpy()
         img = render_bev(scene, [
             (np.asarray(scene.expert_future, np.float64), COLOURS_BGR["expert"], "expert", True),
             (constant_velocity_trajectory(scene.obs), COLOURS_BGR["constant_velocity"], "constant velocity", False),

@@ -41,7 +41,7 @@ from dawam.checkpoint import (
     step_dir,
     write_best,
 )
-from dawam.config import TrainConfig
+from dawam.config import EGO_NOISE_SCALE, AugmentConfig, TrainConfig
 from dawam.data import DataPaths, PlanningDataset
 from dawam.dist import resolve_device
 from dawam.losses import compute_losses, match_expert
@@ -114,6 +114,10 @@ class TrainForward(nn.Module):
             present = (idx == nearest[:, None]).any(dim=1)
             idx = idx.clone()
             idx[:, -1] = torch.where(present, idx[:, -1], nearest)
+        extra = cfg.augment.random_candidates
+        if extra > 0:  # uniformly drawn vocabulary entries, scored and supervised with their labels too
+            rand = torch.randint(0, vocab.shape[0], (idx.shape[0], extra), device=idx.device)
+            idx = torch.cat([idx, rand], dim=1)
         cands = vocab[idx]
         labels = torch.gather(batch["vocab_labels"], 1,
                               idx[..., None].expand(-1, -1, batch["vocab_labels"].shape[-1]))
@@ -152,6 +156,24 @@ class TrainForward(nn.Module):
         sel, sel_ok = torch.gather(neigh, 1, order), torch.gather(ok, 1, order)
         labels = torch.gather(vocab_labels, 1, sel[..., None].expand(-1, -1, vocab_labels.shape[-1]))
         return vocab[sel], labels, sel_ok
+
+
+def augment_input(inp: ModelInput, aug: AugmentConfig) -> ModelInput:
+    """Training augmentation of the planner's inputs (``augment.*``); draws from the global torch RNG, whose state
+    the checkpoints save, so a resumed run draws the same noise. Identity when every knob is 0."""
+    frames, ego = inp.frames, inp.ego_status
+    b = frames.shape[0]
+    if aug.frame_jitter > 0:
+        a = aug.frame_jitter
+        gain = 1.0 + a * (2.0 * torch.rand(b, 1, 1, 1, 1, device=frames.device) - 1.0)
+        offset = a * (torch.rand(b, 1, frames.shape[2], 1, 1, device=frames.device) - 0.5)
+        frames = (frames * gain + offset).clamp(0.0, 1.0)
+    if aug.ego_noise > 0:
+        scale = torch.tensor(EGO_NOISE_SCALE, device=ego.device, dtype=ego.dtype)[: ego.shape[1]]
+        ego = ego + aug.ego_noise * scale * torch.randn_like(ego)
+    if frames is inp.frames and ego is inp.ego_status:
+        return inp
+    return replace(inp, frames=frames, ego_status=ego)
 
 
 def vocab_neighbours(vocab: np.ndarray, k: int) -> torch.Tensor:
@@ -256,7 +278,8 @@ class Trainer:
             self.log(f"train: warning: no validation split {d.val_split!r} in {d.shards} (it has {splits}): no "
                      "validation; the last checkpoint counts as best. Set data.val_split (--set data.val_split=NAME)")
         self.train_ds = PlanningDataset(self.paths, d.train_split, self.vocab, image_hw=cfg.model.image_hw,
-                                        factors=cfg.model.factors, max_negatives=d.max_negatives, cache=d.cache)
+                                        factors=cfg.model.factors, max_negatives=d.max_negatives, cache=d.cache,
+                                        camera_crop=cfg.model.camera_crop)
         self.model = DAWAM(cfg.model, self.vocab).to(self.device)
         if cfg.init_from:
             src = Path(cfg.init_from)
@@ -290,6 +313,9 @@ class Trainer:
         self.best_step: int | None = None
         self._continuing = False  # True once this trainer's state matches the run directory's (resumed or fitted)
         self._saved_step: int | None = None
+        # PDM contexts of the validation scenes, built at the first validation and reused (they depend only on the
+        # scenes); the process-wide dawam.evaluate.CONTEXT_CACHE instead when a caller has switched it on
+        self._val_contexts: dict[tuple[str, str, str], Any] | None = None
 
     # -- schedule, seeds, data order ------------------------------------------------------------------------------
     def _lr_lambda(self, step: int) -> float:
@@ -377,7 +403,8 @@ class Trainer:
     def train_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         self.model.train()
         batch = {k: v.to(self.device, non_blocking=True) for k, v in batch.items()}
-        inp = ModelInput(frames=batch["frames"], ego_status=batch["ego_status"], command=batch["command"])
+        inp = augment_input(ModelInput(frames=batch["frames"], ego_status=batch["ego_status"],
+                                       command=batch["command"]), self.cfg.augment)
         with self._autocast():
             _, terms = forward_losses(self.forward_module, inp, batch=batch)
         self._check_finite(terms)
@@ -410,9 +437,14 @@ class Trainer:
         d = self.cfg.data
         if not self.has_val_split:
             return None
+        from dawam import evaluate as ev
+
+        if self._val_contexts is None:
+            self._val_contexts = ev.CONTEXT_CACHE if ev.CONTEXT_CACHE is not None else {}
         self.model.eval()
         res = evaluate(self.model, d.shards, d.val_split, self.vocab, image_hw=self.cfg.model.image_hw,
-                       device=str(self.device), max_scenes=d.val_max_scenes or None, baselines=False)
+                       device=str(self.device), max_scenes=d.val_max_scenes or None, baselines=False,
+                       context_cache=self._val_contexts)
         return {f"val_{k}": v for k, v in res.table["dawam"].items()}
 
     # -- state ------------------------------------------------------------------------------------------------------

@@ -217,3 +217,22 @@ def test_loss_config_validation():
         LossConfig(lambda_rank=-1.0)
     with pytest.raises(ValueError):
         LossConfig(proposal_temperature_m=0.0)
+
+
+def test_target_smoothing_maps_targets_after_nc_half():
+    s = torch.tensor([[0.3, -1.0]])
+    u = torch.tensor([[0.0, 1.0]])
+    m = torch.tensor([[True, True]])
+    e = 0.1
+    want = F.binary_cross_entropy_with_logits(s, torch.tensor([[0.05, 0.95]]), reduction="none").mean()
+    assert torch.allclose(score_loss(s, u, m, "bce", smoothing=e), want)
+    assert torch.allclose(score_loss(s, u, m, "bce", smoothing=0.0), score_loss(s, u, m, "bce"))
+    # NC 0.5 mapped to 0 ("zero") first, then smoothed to 0.05 (not to 0.5 * 0.9 + 0.05)
+    logits = torch.zeros(1, 1, 2)
+    targets = torch.tensor([[[0.5, 1.0]]])
+    cont = torch.tensor([False, False])
+    _, per = factor_loss(logits, targets, torch.tensor([[True]]), cont, torch.ones(2), "zero", smoothing=e)
+    ref = F.binary_cross_entropy_with_logits(logits, torch.tensor([[[0.05, 0.95]]]), reduction="none")[0, 0]
+    assert torch.allclose(per, ref)
+    with pytest.raises(ValueError):
+        LossConfig(target_smoothing=1.0)

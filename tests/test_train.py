@@ -100,3 +100,84 @@ def test_eval_and_plan_cli(data_dir, tmp_path, capsys):
     assert len(doc["candidates"]) == 8 and 0 <= doc["chosen_index"] < 8
     assert len(doc["trajectory"]) == 8 and doc["latency_ms"] > 0
     assert set(doc["candidates"][0]["factors"]) == {"NC", "DAC", "EP", "TTC", "C"}
+
+
+def test_augmentation_and_random_candidates(data_dir, tmp_path):
+    """augment.*: identity when off; jitter/noise change the inputs reproducibly from the seeded torch RNG; random
+    vocabulary candidates are scored with their own labels; a run with all of them resumes exactly."""
+    import torch
+
+    from dawam.batch import ModelInput
+    from dawam.config import AugmentConfig
+    from dawam.trainer import augment_input
+
+    frames = torch.rand(3, 2, 3, 8, 16)
+    inp = ModelInput(frames=frames, ego_status=torch.randn(3, 5), command=torch.zeros(3, dtype=torch.long))
+    assert augment_input(inp, AugmentConfig()) is inp
+    aug = AugmentConfig(frame_jitter=0.3, ego_noise=1.0)
+    torch.manual_seed(0)
+    a = augment_input(inp, aug)
+    torch.manual_seed(0)
+    b = augment_input(inp, aug)
+    assert torch.equal(a.frames, b.frames) and torch.equal(a.ego_status, b.ego_status)
+    assert not torch.equal(a.frames, inp.frames) and not torch.equal(a.ego_status, inp.ego_status)
+    assert a.frames.min() >= 0 and a.frames.max() <= 1
+    # both history frames of a sample get the same change (identical frames stay identical), samples differ
+    same = ModelInput(frames=frames[:, :1].repeat(1, 2, 1, 1, 1), ego_status=inp.ego_status, command=inp.command)
+    c = augment_input(same, aug).frames
+    assert torch.equal(c[:, 0], c[:, 1])
+    assert not torch.allclose(c[0, 0] - frames[0, 0], c[1, 0] - frames[1, 0])
+    with pytest.raises(ValueError):
+        AugmentConfig(frame_jitter=1.5)
+
+    kw = {"augment.frame_jitter": 0.2, "augment.ego_noise": 1.0, "augment.random_candidates": 5,
+          "loss.target_smoothing": 0.05}
+    t = Trainer(_cfg(data_dir, tmp_path / "probe", **kw))
+    batch = next(iter(t._loader(t._epoch_batches(0))))
+    inp = ModelInput(frames=batch["frames"], ego_status=batch["ego_status"], command=batch["command"])
+    _, targets, _ = t.forward_module(inp, batch)
+    n = t.model.cfg.num_candidates
+    assert targets.candidates.shape[1] == n + 5 + t.cfg.data.max_negatives  # proposals, random, negatives
+    assert not targets.is_negative[:, : n + 5].any()
+    # the extra candidates carry their own vocabulary entry's labels
+    vocab = t.model.proposal.vocabulary
+    for b in range(targets.candidates.shape[0]):
+        for j in range(n, n + 5):
+            k = int(((vocab - targets.candidates[b, j]).abs().flatten(1).sum(1)).argmin())
+            assert torch.allclose(targets.labels[b, j], batch["vocab_labels"][b, k])
+    full = Trainer(_cfg(data_dir, tmp_path / "full", **kw))
+    full.fit()
+    part = Trainer(_cfg(data_dir, tmp_path / "part", **kw))
+    part.fit(stop_at_step=3)
+    again = Trainer(_cfg(data_dir, tmp_path / "part", **kw))
+    assert again.resume()
+    again.fit()
+    assert (tmp_path / "full" / "metrics.jsonl").read_bytes() == (tmp_path / "part" / "metrics.jsonl").read_bytes()
+
+
+def test_eval_context_cache_and_selection_rules_match_plain_eval(data_dir, tmp_path):
+    """evaluate(selection_rules=..., context_cache=...) gives per scene exactly what separate plain evaluations give,
+    and a second call served from the cache is unchanged."""
+    import dataclasses
+
+    from dawam.evaluate import evaluate
+    from dawam.run import load_run
+
+    run = tmp_path / "run"
+    Trainer(_cfg(data_dir, run, **{"optim.max_steps": 3})).fit()
+    model, cfg, vocab = load_run(run, "best")
+    plain = {}
+    for name, w in (("paper", 0.0), ("prior", 1.0)):
+        model.cfg = dataclasses.replace(cfg.model, plan_prior_weight=w)
+        res = evaluate(model, data_dir / "shards", "val", vocab, image_hw=cfg.model.image_hw, baselines=False)
+        plain[name] = [r["dawam.PDMS"] for r in res.rows]
+    model.cfg = cfg.model
+    cache: dict = {}
+    for _ in range(2):
+        res = evaluate(model, data_dir / "shards", "val", vocab, image_hw=cfg.model.image_hw, baselines=True,
+                       selection_rules={"paper": 0.0, "prior": 1.0}, context_cache=cache)
+        assert len(cache) == res.num_scenes == 4
+        for name in ("paper", "prior"):
+            assert [r[f"{name}.PDMS"] for r in res.rows] == plain[name]
+        assert set(res.table) == {"paper", "prior", "constant_velocity", "expert", "oracle_vocab"}
+    assert model.cfg is cfg.model  # the rules do not leak into the model's config

@@ -32,6 +32,10 @@ class ModelConfig:
     # --- input ---
     image_hw: tuple[int, int] = field_help("input frame size (H, W) in pixels; multiples of patch_size",
                                            default=(256, 512))
+    camera_crop: Literal["auto", "on", "off"] = field_help(
+        "camera preprocessing before the resize to image_hw: drop 28/1080 of the height at the top and at the bottom "
+        "(the authors' 28 rows of NAVSIM's 1920x1080 cam_f0); auto = only for 1920x1080 frames (synthetic and AV2 "
+        "frames are left alone), on = every frame, off = never (dawam/features.py)", default="auto")
     pixel_mean: tuple[float, float, float] = field_help("per-channel mean for frames given in [0, 1] (ImageNet)",
                                                         default=(0.485, 0.456, 0.406))
     pixel_std: tuple[float, float, float] = field_help("per-channel std (ImageNet)", default=(0.229, 0.224, 0.225))
