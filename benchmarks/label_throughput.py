@@ -32,6 +32,7 @@ import sys
 import tempfile
 import time
 import tracemalloc
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -305,25 +306,32 @@ def worker_scaling(num_scenes: int, k: int) -> None:
         n = sum(len(g[2]) for g in groups)
         v = vocabulary(k, np.random.default_rng(0))
         np.save(root / "vocab.npy", v)
-        runs = [("1 worker (inline)", dict(workers=0)), ("2 workers (process)", dict(workers=2))]
-        try:
-            import ray
-
-            runs.append(("2 workers (ray)", dict(workers=2, backend="ray")))
-        except ImportError:
-            ray = None
         print(f"label stage, {n} scenes in {len(groups)} shards, K={k} (+ expert), wall time:")
-        base = None
-        for j, (label, kw) in enumerate(runs):
-            if kw.get("backend") == "ray" and not ray.is_initialized():
-                ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-            cpu0 = _cpu_s()
-            t = time.perf_counter()
-            run_label(root / "shards", root / "vocab.npy", root / f"labels{j}", LabelStageConfig(force=True, **kw))
-            wall = time.perf_counter() - t
-            base = _report_run(label, j, n, wall, _cpu_s() - cpu0, base, kw.get("backend") == "ray")
-        if ray is not None and ray.is_initialized():
-            ray.shutdown()
+        compare_workers(n, lambda j, kw: run_label(root / "shards", root / "vocab.npy", root / f"labels{j}",
+                                                   LabelStageConfig(force=True, **kw)))
+
+
+def compare_workers(n: int, run: Callable[[int, dict], object]) -> None:
+    """Time ``run(j, kwargs)`` (a stage run into its own output ``j``) inline, with 2 process workers and, when Ray is
+    installed, 2 Ray workers on a local 2-CPU instance; one line per run (:func:`_report_run`)."""
+    runs = [("1 worker (inline)", {}), ("2 workers (process)", dict(workers=2))]
+    try:
+        import ray
+
+        runs.append(("2 workers (ray)", dict(workers=2, backend="ray")))
+    except ImportError:
+        ray = None
+    base = None
+    for j, (label, kw) in enumerate(runs):
+        if kw.get("backend") == "ray" and not ray.is_initialized():
+            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+        cpu0 = _cpu_s()
+        t = time.perf_counter()
+        run(j, kw)
+        wall = time.perf_counter() - t
+        base = _report_run(label, j, n, wall, _cpu_s() - cpu0, base, kw.get("backend") == "ray")
+    if ray is not None and ray.is_initialized():
+        ray.shutdown()
 
 
 def _cpu_s() -> float:

@@ -38,7 +38,7 @@ import torch  # noqa: E402
 
 torch.set_num_threads(1)
 
-from label_throughput import _cpu_s, _report_run, synth_scenes  # noqa: E402
+from label_throughput import compare_workers, synth_scenes  # noqa: E402
 
 import pipeline.pdm as pdm  # noqa: E402
 from bank.augment import augment_experts  # noqa: E402
@@ -143,26 +143,10 @@ def worker_scaling(root: Path, num_scenes: int, bank_min: int, max_retrieved: in
     shard_dir = synthetic_shards(root / "wshards", num_scenes)
     bank_dir = root / "wbank"
     dense_bank(shard_dir, bank_dir, bank_min)
-    runs = [("1 worker (inline)", {}), ("2 workers (process)", dict(workers=2))]
-    try:
-        import ray
-
-        runs.append(("2 workers (ray)", dict(workers=2, backend="ray")))
-    except ImportError:
-        ray = None
     n_shards = len(list_shards(shard_dir))
     print(f"mine stage, {num_scenes} scenes in {n_shards} shards, bank >= {bank_min}, wall time:")
-    base = None
-    for j, (label, kw) in enumerate(runs):
-        if kw.get("backend") == "ray" and not ray.is_initialized():
-            ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
-        cpu0 = _cpu_s()
-        t = time.perf_counter()
-        run_mine(shard_dir, bank_dir, root / f"wneg{j}", MineConfig(max_retrieved=max_retrieved, force=True, **kw))
-        wall = time.perf_counter() - t
-        base = _report_run(label, j, num_scenes, wall, _cpu_s() - cpu0, base, kw.get("backend") == "ray")
-    if ray is not None and ray.is_initialized():
-        ray.shutdown()
+    compare_workers(num_scenes, lambda j, kw: run_mine(shard_dir, bank_dir, root / f"wneg{j}",
+                                                       MineConfig(max_retrieved=max_retrieved, force=True, **kw)))
 
 
 def main() -> None:
