@@ -14,7 +14,7 @@ from typing import Callable, Literal
 
 import numpy as np
 
-from dawam_core.se2 import to_local_xy
+from dawam_core.se2 import rotate_vectors, to_local_xy
 from pipeline.pdm.collision import STOPPED_SPEED_MPS, AgentTracks, FclNarrowphase, boxes_intersect
 from pipeline.pdm.geometry import PolygonGrid, PolygonSet, polygon_intersects_aabb
 from pipeline.pdm.metrics import Polyline
@@ -122,11 +122,6 @@ class SceneContext:
         return 41 if self.mode == "v1" else 41 - 9
 
 
-def _rot_local(v: np.ndarray, yaw: float) -> np.ndarray:
-    c, s = np.cos(yaw), np.sin(yaw)
-    return np.stack([c * v[..., 0] + s * v[..., 1], -s * v[..., 0] + c * v[..., 1]], axis=-1)
-
-
 def _tracks_from_scene(scene: PlainScene, origin: np.ndarray, n_frames: int, source: str) -> AgentTracks:
     st = scene.agent_states[:n_frames]
     valid = scene.agent_valid[:n_frames].copy()
@@ -139,7 +134,7 @@ def _tracks_from_scene(scene: PlainScene, origin: np.ndarray, n_frames: int, sou
         raise ValueError(f"{source}: agent_types has unknown object types {bad}; expected one of {OBJECT_TYPES}")
     center = to_local_xy(st[..., [SceneAgentCol.CX, SceneAgentCol.CY]], origin)
     yaw = st[..., SceneAgentCol.YAW] - origin[2]
-    vel = _rot_local(st[..., [SceneAgentCol.VX, SceneAgentCol.VY]], origin[2])
+    vel = rotate_vectors(st[..., [SceneAgentCol.VX, SceneAgentCol.VY]], -origin[2])
     hl = 0.5 * st[..., SceneAgentCol.LENGTH]
     hw = 0.5 * st[..., SceneAgentCol.WIDTH]
     if np.any((hl[valid] <= 0) | (hw[valid] <= 0)):

@@ -13,7 +13,7 @@ from typing import Any
 
 import numpy as np
 
-from dawam_core.se2 import to_local_xy
+from dawam_core.se2 import rotate_vectors, to_local_xy
 from pipeline.pdm.context import SIM_TIMES_S, Mode, PendingReference, ReferenceInfo, SceneContext, prepare_context
 from pipeline.pdm.evaluate import aggregate, eval_blocks, evaluate_states
 from pipeline.pdm.labels import LabelCol, Labels
@@ -68,7 +68,6 @@ def planner_inputs(scene: PlainScene, ctx: SceneContext) -> PlannerInputs:
     centerline = np.column_stack([to_local_xy(cl[:, :2], origin), cl[:, 2] - origin[2]])
     live = scene.agent_valid[0] & (scene.agent_tokens != "") & (scene.agent_types != "")
     st = scene.agent_states[0, live].astype(np.float64)
-    c, s_ = np.cos(origin[2]), np.sin(origin[2])
     vxy = st[:, [SceneAgentCol.VX, SceneAgentCol.VY]]
     limit = float(scene.speed_limit_mps)
     return PlannerInputs(
@@ -76,7 +75,7 @@ def planner_inputs(scene: PlainScene, ctx: SceneContext) -> PlannerInputs:
         object_xy=to_local_xy(st[:, [SceneAgentCol.CX, SceneAgentCol.CY]], origin),
         object_yaw=st[:, SceneAgentCol.YAW] - origin[2], object_length=st[:, SceneAgentCol.LENGTH],
         object_width=st[:, SceneAgentCol.WIDTH],
-        object_vxy=np.column_stack([c * vxy[:, 0] + s_ * vxy[:, 1], -s_ * vxy[:, 0] + c * vxy[:, 1]]),
+        object_vxy=rotate_vectors(vxy, -origin[2]),
         object_type=scene.agent_types[live].astype(str),
         red_light_rings=tuple(r for r, on in zip(ctx.red_light_rings, ctx.red_light_on[0]) if on))
 
