@@ -275,20 +275,20 @@ class NuPlanMap:
         """Incoming / outgoing edges of lanes and roadblocks over the whole map (attribute columns only, read once),
         so edges that leave a window are still known."""
         if self._edges is None:
-            lane_in: dict[str, list[str]] = defaultdict(list)
-            lane_out: dict[str, list[str]] = defaultdict(list)
-            lc = self._gpkg.read_table("lane_connectors", ("fid", "exit_lane_fid", "entry_lane_fid"))
-            for f, ex, en in zip(lc["fid"], lc["exit_lane_fid"], lc["entry_lane_fid"]):
-                lane_out[_sid(ex)].append(_sid(f))
-                lane_in[_sid(en)].append(_sid(f))
-            rb_in: dict[str, list[str]] = defaultdict(list)
-            rb_out: dict[str, list[str]] = defaultdict(list)
-            rbc = self._gpkg.read_table("lane_group_connectors", ("fid", "from_lane_group_fid", "to_lane_group_fid"))
-            for f, fr, to in zip(rbc["fid"], rbc["from_lane_group_fid"], rbc["to_lane_group_fid"]):
-                rb_out[_sid(fr)].append(_sid(f))
-                rb_in[_sid(to)].append(_sid(f))
-            self._edges = (dict(lane_in), dict(lane_out), dict(rb_in), dict(rb_out))
+            lane_in, lane_out = self._connector_edges("lane_connectors", "exit_lane_fid", "entry_lane_fid")
+            rb_in, rb_out = self._connector_edges("lane_group_connectors", "from_lane_group_fid", "to_lane_group_fid")
+            self._edges = (lane_in, lane_out, rb_in, rb_out)
         return self._edges
+
+    def _connector_edges(self, table: str, from_col: str, to_col: str) -> tuple[dict[str, list[str]], ...]:
+        """(incoming, outgoing): for each object id, the connectors of ``table`` that end / start at it."""
+        t = self._gpkg.read_table(table, ("fid", from_col, to_col))
+        incoming: dict[str, list[str]] = defaultdict(list)
+        outgoing: dict[str, list[str]] = defaultdict(list)
+        for f, fr, to in zip(t["fid"], t[from_col], t[to_col]):
+            outgoing[_sid(fr)].append(_sid(f))
+            incoming[_sid(to)].append(_sid(f))
+        return dict(incoming), dict(outgoing)
 
     def read(self, window: tuple[float, float, float, float] | None = None) -> NuPlanMapData:
         """Map objects whose bounding box meets ``window`` (``xmin, ymin, xmax, ymax`` in the map's UTM frame; the
