@@ -65,14 +65,14 @@ def main() -> None:
     from dawam_core.io import atomic_write_json, sha256_file
     from pipeline.formats.shard import write_shard
     from pipeline.scenes import cut_navsim_scenes
-    from pipeline.sources.navsim.metric_cache import plan_route
+    from pipeline.sources.navsim.metric_cache import RouteGraph, plan_route
     from pipeline.sources.navsim.sidecar import read_navsim_sidecar
 
-    full = NuPlanMap(gpkg).read(window)
+    graph = RouteGraph(NuPlanMap(gpkg).read(window))  # per log
     f0 = res.scenes[0].frame_idx
     pose0 = [res.log.ego_xyz_m[f0, 0], res.log.ego_xyz_m[f0, 1], res.log.ego_yaw_rad[f0]]
     rb = res.frames[f0]["roadblock_ids"]
-    rows.insert(3, ("metric-cache route of one scene (plan_route)", lambda: plan_route(full, pose0, rb)))
+    rows.insert(3, ("metric-cache route of one scene (plan_route)", lambda: plan_route(graph, pose0, rb)))
     rows.insert(4, (f"sha256 of map.gpkg ({gpkg.stat().st_size / 1e6:.1f} MB)", lambda: sha256_file(gpkg)))
     with tempfile.TemporaryDirectory() as tmp:
         mcap, side = Path(tmp) / "a.mcap", Path(tmp) / "a.navsim.json"

@@ -37,7 +37,7 @@ from pipeline.pdm.geometry import ego_footprint, point_segment_distances, polygo
 from pipeline.sources.navsim.nuplan_map import MapLane, MapRoadblock, NuPlanMapData
 from pipeline.types import PACIFICA, EgoSpec
 
-__all__ = ["RoutePlan", "discrete_path", "plan_route"]
+__all__ = ["RouteGraph", "RoutePlan", "discrete_path", "plan_route"]
 
 PROXIMAL_RADIUS_M: Final[float] = 1.0
 HEADING_THRESH_RAD: Final[float] = np.pi / 4
@@ -92,14 +92,26 @@ def _overlap_area_m2(ring_a: np.ndarray, ring_b: np.ndarray, cell_m: float = LOO
     return float(inside.sum()) * cell_m * cell_m
 
 
-class _Graph:
-    """Roadblocks (and connectors) with their lanes, by id, over one map read."""
+class RouteGraph:
+    """Roadblocks (and connectors) with their lanes, by id, over one map read: built once per log and shared by its
+    scenes (the lanes' discrete paths are computed once, the roadblocks ordered and boxed once)."""
 
     def __init__(self, data: NuPlanMapData):
         self.data = data
         self.lanes: Mapping[str, MapLane] = data.lanes
         self.blocks: Mapping[str, MapRoadblock] = data.roadblocks
         self._paths: dict[str, np.ndarray] = {}
+        # NAVSIM's proximity query order: the ROADBLOCK layer, then ROADBLOCK_CONNECTOR, each by feature id
+        self.order = sorted(self.blocks, key=lambda k: (self.blocks[k].is_connector, _num(k)))
+        self._bbox = np.array([[*self.blocks[k].polygon.min(0), *self.blocks[k].polygon.max(0)] for k in self.order]
+                              ).reshape(-1, 4)
+
+    def near(self, p: np.ndarray, radius_m: float) -> list[str]:
+        """Roadblocks (in :attr:`order`) whose bounding box comes within ``radius_m`` of point ``p``."""
+        b = self._bbox
+        ok = (b[:, 0] - radius_m <= p[0]) & (p[0] <= b[:, 2] + radius_m) & (b[:, 1] - radius_m <= p[1]) \
+            & (p[1] <= b[:, 3] + radius_m)
+        return [self.order[i] for i in np.flatnonzero(ok)]
 
     def path(self, lane_id: str) -> np.ndarray:
         if lane_id not in self._paths:
@@ -116,14 +128,14 @@ class _Graph:
         return [e for e in (b.outgoing if forward else b.incoming) if e in self.blocks]
 
 
-def _roadblock_candidates(g: _Graph, pose: np.ndarray, route_ids: Sequence[str]) -> tuple[str, list[str]]:
+def _roadblock_candidates(g: RouteGraph, pose: np.ndarray, route_ids: Sequence[str]) -> tuple[str, list[str]]:
     """``get_current_roadblock_candidates``: the most promising starting roadblock and the candidate list."""
     p = pose[:2]
-    order = sorted(g.blocks, key=lambda k: (g.blocks[k].is_connector, _num(k)))  # ROADBLOCK layer, then connectors
-    cands = [k for k in order if _point_polygon_distance(p, g.blocks[k].polygon) <= PROXIMAL_RADIUS_M]
+    cands = [k for k in g.near(p, PROXIMAL_RADIUS_M)
+             if _point_polygon_distance(p, g.blocks[k].polygon) <= PROXIMAL_RADIUS_M]
     if not cands:  # the nearest roadblock and the nearest connector
         for conn in (False, True):
-            layer = [k for k in order if g.blocks[k].is_connector == conn]
+            layer = [k for k in g.order if g.blocks[k].is_connector == conn]
             if layer:
                 cands.append(min(layer, key=lambda k: _point_polygon_distance(p, g.blocks[k].polygon)))
     if not cands:
@@ -153,7 +165,7 @@ def _num(k: str) -> tuple[int, str]:
     return (int(k), k) if k.isdigit() else (1 << 62, k)
 
 
-def _bfs(g: _Graph, start: str, targets: Sequence[str], max_depth: int, forward: bool
+def _bfs(g: RouteGraph, start: str, targets: Sequence[str], max_depth: int, forward: bool
          ) -> tuple[list[str], bool]:
     """``BreadthFirstSearchRoadBlock.search``: level-order search with a depth sentinel; returns the path (start
     first for a forward search, the found block first for a backward one) and whether a target was reached."""
@@ -189,7 +201,7 @@ def _bfs(g: _Graph, start: str, targets: Sequence[str], max_depth: int, forward:
     return path, found
 
 
-def _correct_route(g: _Graph, pose: np.ndarray, route_ids: list[str]) -> list[str]:
+def _correct_route(g: RouteGraph, pose: np.ndarray, route_ids: list[str]) -> list[str]:
     """``route_roadblock_correction`` (fixes 1-3)."""
     start, start_cands = _roadblock_candidates(g, pose, route_ids)
     route = list(route_ids)
@@ -216,7 +228,7 @@ def _correct_route(g: _Graph, pose: np.ndarray, route_ids: list[str]) -> list[st
     return _cut_loops(g, route)
 
 
-def _cut_loops(g: _Graph, route: list[str]) -> list[str]:
+def _cut_loops(g: RouteGraph, route: list[str]) -> list[str]:
     """``remove_route_loops``: cut the route at the first roadblock connector that overlaps an earlier one by more
     than 1 m² (the first connector only seeds the check)."""
     seen: list[np.ndarray] = []
@@ -233,7 +245,7 @@ def _cut_loops(g: _Graph, route: list[str]) -> list[str]:
     return route
 
 
-def _starting_lane(g: _Graph, pose: np.ndarray, route_lanes: Sequence[str], ego: EgoSpec) -> str:
+def _starting_lane(g: RouteGraph, pose: np.ndarray, route_lanes: Sequence[str], ego: EgoSpec) -> str:
     """``_get_starting_lane``."""
     p = pose[:2]
     hits, errs = [], []
@@ -259,7 +271,7 @@ def _starting_lane(g: _Graph, pose: np.ndarray, route_lanes: Sequence[str], ego:
     return best
 
 
-def _dijkstra(g: _Graph, start: str, candidates: Sequence[str], target_block: str) -> tuple[list[str], bool]:
+def _dijkstra(g: RouteGraph, start: str, candidates: Sequence[str], target_block: str) -> tuple[list[str], bool]:
     """Nuplan-garage's lane-level Dijkstra (cost = baseline length; list-based queue, first minimum wins)."""
     cand = set(candidates)
     length = {}
@@ -315,15 +327,16 @@ def _dijkstra(g: _Graph, start: str, candidates: Sequence[str], target_block: st
     return path, found
 
 
-def plan_route(data: NuPlanMapData, rear_axle_pose: np.ndarray, roadblock_ids: Sequence[str],
+def plan_route(data: NuPlanMapData | RouteGraph, rear_axle_pose: np.ndarray, roadblock_ids: Sequence[str],
                ego: EgoSpec = PACIFICA) -> RoutePlan:
     """The metric cache's route, on-route lanes and centerline for an ego at ``rear_axle_pose`` (x, y, heading in
-    the map frame) with the frame's route ``roadblock_ids``.
+    the map frame) with the frame's route ``roadblock_ids``; pass a :class:`RouteGraph` to share its per-map work
+    across the scenes of a log.
 
     Raises:
         ValueError: the window holds no roadblock / no on-route lane, or the route names no known roadblock.
     """
-    g = _Graph(data)
+    g = data if isinstance(data, RouteGraph) else RouteGraph(data)
     pose = np.asarray(rear_axle_pose, np.float64)
     route = [r for r in dict.fromkeys(str(r) for r in roadblock_ids)]
     unknown = [r for r in route if r not in g.blocks]

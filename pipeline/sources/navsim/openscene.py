@@ -49,6 +49,7 @@ from typing import Any, Final
 import numpy as np
 
 from dawam_core.rotation import quat_wxyz_to_rotmat
+from pipeline.sources.navsim.metric_cache import RouteGraph, plan_route
 from pipeline.sources.navsim.nuplan_map import MAP_VERSION, load_nuplan_map
 from pipeline.sources.navsim.pickles import load_pickle
 from pipeline.types import (
@@ -240,21 +241,19 @@ class NavsimScene:
         return out
 
 
-def route_metric_cache(data: Any, frame: Mapping[str, Any], pose: np.ndarray) -> dict[str, Any]:
+def route_metric_cache(graph: RouteGraph, frame: Mapping[str, Any], pose: np.ndarray) -> dict[str, Any]:
     """The scene's route as NAVSIM's metric cache derives it (:func:`~.metric_cache.plan_route`) from the initial
     frame's ``roadblock_ids`` and rear-axle pose, as a JSON-able record; ``{"error": ...}`` when it cannot be made
     (``convert`` then skips the scene and counts it)."""
-    from pipeline.sources.navsim.metric_cache import plan_route
-
     rb = [str(r) for r in (frame.get("roadblock_ids") or ())]
     try:
-        plan = plan_route(data, pose, rb)
+        plan = plan_route(graph, pose, rb)
     except ValueError as e:
         return {"error": f"frame {frame.get('token')}: route: {e}"}
     return {"route_roadblock_ids": list(plan.roadblock_ids), "route_lane_ids": list(plan.route_lane_ids),
             "start_lane_id": plan.start_lane_id, "lane_path": list(plan.lane_path),
             "speed_limit_mps": plan.speed_limit_mps,
-            "unknown_roadblock_ids": [r for r in rb if r not in data.roadblocks],
+            "unknown_roadblock_ids": [r for r in rb if r not in graph.blocks],
             "centerline": [[float(v) for v in row] for row in plan.centerline]}
 
 
@@ -586,8 +585,9 @@ def import_openscene_log(
 
     log_name = str(frames[0]["log_name"])
     flt = scene_filter or SceneFilter()
+    graph = RouteGraph(map_window)  # per-log map work, shared by the log's scenes
     scenes = tuple(dataclasses.replace(s, metric_cache=route_metric_cache(
-        map_window, frames[s.frame_idx], np.array([ego_xyz[s.frame_idx, 0], ego_xyz[s.frame_idx, 1],
+        graph, frames[s.frame_idx], np.array([ego_xyz[s.frame_idx, 0], ego_xyz[s.frame_idx, 1],
                                                    ego_yaw[s.frame_idx]])))
         for s in navsim_scenes(frames, flt))
     log = LogSegment(
