@@ -170,8 +170,13 @@ class _Objects:
         return len(self.speed)
 
     def centers_at(self, step: int, res: int) -> np.ndarray:
-        dt = float(res * (step // res)) * SIM_DT_S
-        return self.center0 + dt * self.dxy
+        return self.center0 + _forecast_dt(step, res) * self.dxy
+
+
+def _forecast_dt(step: int, res: int) -> float:
+    """Seconds of constant-velocity motion in the planner's forecast at a 0.1 s step: each sample is held for
+    ``res`` steps (PDMObservation samples every ``res`` steps; ``observation[t]`` is sample ``t // res``)."""
+    return float(res * (int(step) // res)) * SIM_DT_S
 
 
 def _objects(inp: PlannerInputs, ego_box: np.ndarray, params: ReferencePlannerParams) -> _Objects:
@@ -322,7 +327,7 @@ def _corridor_members(objs: _Objects, steps: np.ndarray, corridor: np.ndarray, h
     progress = {int(t): np.zeros(0) for t in steps}
     if not objs.num:
         return members, progress
-    dt = np.array([float(params.forecast_res * (int(t) // params.forecast_res)) * SIM_DT_S for t in steps])
+    dt = np.array([_forecast_dt(t, params.forecast_res) for t in steps])
     centers = objs.center0[None] + dt[:, None, None] * objs.dxy[None]  # (T, N, 2)
     reach = np.hypot(objs.half_length, objs.half_width) + half_w
     lo, hi = corridor.min(0), corridor.max(0)
@@ -355,7 +360,7 @@ def _corridor_members(objs: _Objects, steps: np.ndarray, corridor: np.ndarray, h
 def forecast_tracks(objs: _Objects, n_frames: int, params: ReferencePlannerParams) -> AgentTracks:
     """The planner's observation as the scorer's agent tracks (red lights and t0-touched objects left out)."""
     keep = np.flatnonzero(~objs.ignored[:objs.num])
-    dt = np.array([float(params.forecast_res * (t // params.forecast_res)) * SIM_DT_S for t in range(n_frames)])
+    dt = np.array([_forecast_dt(t, params.forecast_res) for t in range(n_frames)])
     center = objs.center0[keep][None] + dt[:, None, None] * objs.dxy[keep][None]
     ones = np.ones((n_frames, len(keep)))
     return AgentTracks(center_xy=center, yaw=ones * objs.yaw[keep], half_length=ones * objs.half_length[keep],
