@@ -8,6 +8,7 @@ atomic adds, so the last bits can differ between runs.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
@@ -207,8 +208,21 @@ def coverage(poses: np.ndarray, vocab: np.ndarray, distance: str = "ade",
     """
     if distance not in DISTANCES:
         raise ValueError(f"unknown distance {distance!r}; choose one of {DISTANCES}")
-    d, idx = Retriever(vocab, distance).knn(poses, 1)
-    d, idx = d[:, 0].astype(np.float64), idx[:, 0]
+    idx = Retriever(vocab, distance).knn(poses, 1)[1][:, 0]
+    # The reported distances are recomputed in float64 from the nearest entries, elementwise with a fixed summation
+    # order, so the statistics (stored in build-bank's records) are the same bytes in every run.
+    q_xy = np.asarray(poses, dtype=np.float64)[..., :2]
+    v_xy = np.asarray(vocab, dtype=np.float64)[idx][..., :2]
+    norms = np.sqrt(np.square(q_xy[..., 0] - v_xy[..., 0]) + np.square(q_xy[..., 1] - v_xy[..., 1]))  # (N, T)
+    if distance == "fde":
+        d = norms[:, -1]
+    elif distance == "max":
+        d = norms.max(axis=1)
+    else:
+        d = norms[:, 0].copy()
+        for t in range(1, norms.shape[1]):
+            d += norms[:, t]
+        d /= norms.shape[1]
     edges = np.asarray(bins if bins is not None else np.round(np.arange(0, 2.01, 0.1), 2), dtype=np.float64)
     if edges.ndim != 1 or edges.size < 2 or not np.isfinite(edges).all() or np.any(np.diff(edges) <= 0):
         raise ValueError("bins: expected at least two finite, increasing edges")
@@ -218,7 +232,7 @@ def coverage(poses: np.ndarray, vocab: np.ndarray, distance: str = "ade",
         "distance": distance,
         "n": int(d.size),
         "k": int(np.asarray(vocab).shape[0]),
-        "mean": float(d.mean()),
+        "mean": math.fsum(d.tolist()) / d.size,
         "p50": float(p50),
         "p90": float(p90),
         "p99": float(p99),

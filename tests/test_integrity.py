@@ -6,6 +6,7 @@ Each test builds the bad file itself and asserts the exit code and the one-line 
 
 from __future__ import annotations
 
+import difflib
 import errno
 import json
 import os
@@ -344,9 +345,25 @@ def test_kill_9_at_random_moments_then_resume_gives_identical_bytes(stage, pipel
                    env=os.environ | {"DAWAM_NO_PROGRESS": "1"})
     killed = tmp_path / "killed"
     workers = _kill_and_resume(STAGES[stage](pipeline_dir, str(killed)), rng.uniform(1.2, 3.0, size=2).tolist())
-    assert _files(killed) == _files(clean)
+    _assert_same_files(killed, clean)
     time.sleep(0.5)
     assert not [p for p in workers if _alive(p)], "worker processes outlived their killed parent"
+
+
+def _assert_same_files(got_dir: Path, want_dir: Path) -> None:
+    """Equal trees, or a failure that names each differing file and, for text, the differing lines."""
+    got, want = _files(got_dir), _files(want_dir)
+    problems = [f"only in the resumed run: {sorted(set(got) - set(want))}"] if set(got) - set(want) else []
+    problems += [f"missing after resume: {sorted(set(want) - set(got))}"] if set(want) - set(got) else []
+    for name in sorted(set(got) & set(want)):
+        if got[name] != want[name]:
+            try:
+                lines = difflib.unified_diff(want[name].decode().splitlines(), got[name].decode().splitlines(),
+                                             "clean/" + name, "resumed/" + name, lineterm="", n=1)
+                problems.append("\n".join(lines))
+            except UnicodeDecodeError:
+                problems.append(f"{name}: binary contents differ")
+    assert not problems, "\n".join(problems)
 
 
 def _alive(pid: int) -> bool:
