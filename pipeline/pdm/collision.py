@@ -40,6 +40,7 @@ CLUSTER = 32  # candidates per broadphase cluster
 CHUNK = 16384  # elements per vectorised pass over entries (temporaries of <= 128 kB stay in reused heap memory)
 _HIT, _MISS, _UNDECIDED = 1, 2, 3
 _QUICK_TOL_M = 1e-7  # extra gap of the trigonometry-free rejection (see _precheck)
+_DEEP_M = 1e-5  # overlap on every separating axis above which a pair is a certain contact without FCL
 
 
 class FclNarrowphase:
@@ -85,8 +86,9 @@ class FclNarrowphase:
 
 def _precheck(c1x, c1y, yaw1, cos1, sin1, hl1, hw1, c2x, c2y, yaw2, cos2, sin2, hl2, hw2, quick: bool = False
               ) -> np.ndarray:
-    """The certain part of :func:`boxes_intersect` for pair arrays: HIT (inscribed circles overlap), MISS (bounding
-    circles apart, or a separating axis with a gap above the margin) or UNDECIDED (FCL decides).
+    """The certain part of :func:`boxes_intersect` for pair arrays: HIT (inscribed circles overlap, or the boxes
+    overlap by more than ``_DEEP_M`` on all four separating axes), MISS (bounding circles apart, or a separating axis
+    with a gap above the margin) or UNDECIDED (near touching: FCL decides).
 
     ``quick``: first reject, without trigonometry, the pairs that the separating-axis test certainly rejects: the
     relative angle's |cos| and |sin| are taken from the products of the headings' cos/sin (off by < 1e-9 for
@@ -128,9 +130,15 @@ def _precheck(c1x, c1y, yaw1, cos1, sin1, hl1, hw1, c2x, c2y, yaw2, cos2, sin2, 
         co2, si2 = cos2[idx], sin2[idx]
         along2 = np.abs(dd0 * co2 + dd1 * si2)
         across2 = np.abs(-dd0 * si2 + dd1 * co2)
-        sep = ((along > a1 + a2 * cr + b2 * sr + _MARGIN_M) | (across > b1 + a2 * sr + b2 * cr + _MARGIN_M)
-               | (along2 > a2 + a1 * cr + b1 * sr + _MARGIN_M) | (across2 > b2 + a1 * sr + b1 * cr + _MARGIN_M))
-        status[idx[~sep]] = _UNDECIDED
+        r_along, r_across = a1 + a2 * cr + b2 * sr, b1 + a2 * sr + b2 * cr  # projected half extents per axis
+        r_along2, r_across2 = a2 + a1 * cr + b1 * sr, b2 + a1 * sr + b1 * cr
+        sep = ((along > r_along + _MARGIN_M) | (across > r_across + _MARGIN_M)
+               | (along2 > r_along2 + _MARGIN_M) | (across2 > r_across2 + _MARGIN_M))
+        # overlapping on all four axes by more than the margin: the boxes certainly intersect (no separating axis)
+        deep = ((along < r_along - _DEEP_M) & (across < r_across - _DEEP_M)
+                & (along2 < r_along2 - _DEEP_M) & (across2 < r_across2 - _DEEP_M))
+        status[idx[~sep & ~deep]] = _UNDECIDED
+        status[idx[deep]] = _HIT
     return status
 
 

@@ -117,20 +117,11 @@ class _Path:
         self._line = Polyline(st[:, :2])
 
     def interpolate(self, s: np.ndarray) -> np.ndarray:
-        """Poses at progress ``s``: SciPy ``interp1d(progress, states)`` (linear; its exact arithmetic: left
-        searchsorted, ``slope * (s - s_lo) + y_lo``; the progress is already sorted) on ``s`` clipped to
-        [1e-5, length], heading wrapped, NaN (zero-length path) -> 0, as PDMPath. Written out because it runs 120
-        times per scene and SciPy's call overhead was a quarter of the planner's time."""
-        x = self.progress
+        """Poses at progress ``s``: SciPy ``interp1d(progress, states)`` on ``s`` clipped to [1e-5, length], as
+        PDMPath (see :func:`_lerp`)."""
         q = np.clip(np.asarray(s, np.float64), 1e-5, self.length)
-        hi = np.clip(np.searchsorted(x, q), 1, len(x) - 1)
-        lo = hi - 1
-        with np.errstate(divide="ignore", invalid="ignore"):
-            slope = (self.states[hi] - self.states[lo]) / (x[hi] - x[lo])[..., None]
-        out = slope * (q - x[lo])[..., None] + self.states[lo]
-        out[..., 2] = np.arctan2(np.sin(out[..., 2]), np.cos(out[..., 2]))
-        out[np.isnan(out)] = 0.0
-        return out
+        hi = np.clip(np.searchsorted(self.progress, q), 1, len(self.progress) - 1)
+        return _lerp(self.progress, self.states, q, hi)
 
     def project(self, xy: np.ndarray) -> np.ndarray:
         return self._line.project(np.atleast_2d(xy))
@@ -148,6 +139,40 @@ class _Path:
         theta = states[:, 2] + np.pi / 2
         return np.column_stack([states[:, 0] + np.cos(theta) * offset_m, states[:, 1] + np.sin(theta) * offset_m,
                                 states[:, 2]])
+
+
+def _lerp(progress: np.ndarray, states: np.ndarray, q: np.ndarray, hi: np.ndarray) -> np.ndarray:
+    """SciPy ``interp1d``'s linear arithmetic (``slope * (q - x_lo) + y_lo`` with ``hi`` its left searchsorted index,
+    >= 1), heading wrapped, NaN (zero-length segment) -> 0, as PDMPath. Written out because SciPy's call overhead
+    was a quarter of the planner's time. Elementwise, so rows of several paths concatenated (``hi`` into the
+    concatenation) give each path's own values."""
+    lo = hi - 1
+    with np.errstate(divide="ignore", invalid="ignore"):
+        slope = (states[hi] - states[lo]) / (progress[hi] - progress[lo])[..., None]
+    out = slope * (q - progress[lo])[..., None] + states[lo]
+    out[..., 2] = np.arctan2(np.sin(out[..., 2]), np.cos(out[..., 2]))
+    out[np.isnan(out)] = 0.0
+    return out
+
+
+class _Paths:
+    """Several paths interpolated in one batch: row ``i`` of a query lies on path ``path_of[i]``."""
+
+    def __init__(self, paths: list[_Path], path_of: np.ndarray):
+        self.paths, self.path_of = paths, path_of
+        self.rows = [np.flatnonzero(path_of == i) for i in range(len(paths))]
+        self.progress = np.concatenate([p.progress for p in paths])
+        self.states = np.concatenate([p.states for p in paths])
+        self.base = np.cumsum([0] + [len(p.progress) for p in paths])[:-1]
+        self.length = np.array([p.length for p in paths])[path_of]
+
+    def interpolate(self, s: np.ndarray) -> np.ndarray:
+        """(M,) progress, one per row -> (M, 3) poses."""
+        q = np.clip(np.asarray(s, np.float64), 1e-5, self.length)
+        hi = np.empty(q.shape, np.int64)
+        for p, r, b in zip(self.paths, self.rows, self.base):
+            hi[r] = np.clip(np.searchsorted(p.progress, q[r]), 1, len(p.progress) - 1) + b
+        return _lerp(self.progress, self.states, q, hi)
 
 
 @dataclass(frozen=True)
@@ -236,63 +261,69 @@ def _path_plan(path: _Path, objs: _Objects, ego, params: ReferencePlannerParams,
 
 def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarray, ego,
             params: ReferencePlannerParams) -> np.ndarray:
-    """The proposals (len(plans) * len(targets), 41, 3): path-major, all paths unrolled together (each proposal's
-    arithmetic is its own; batching only shares the numpy calls)."""
-    n = len(targets)
-    rows = [np.arange(i * n, (i + 1) * n) for i in range(len(plans))]
-    m = n * len(plans)
-    v_target = np.tile(targets, len(plans))
+    """The proposals (len(plans) * len(targets), 41, 3): path-major, all paths unrolled together. Each proposal's
+    arithmetic is its own (elementwise, in the order NAVSIM's per-proposal loop does it); batching only shares the
+    numpy calls: one (proposal x object) table per update step holds every path's corridor objects, a proposal
+    seeing only its own path's (the others are never ahead)."""
+    n, n_paths = len(targets), len(plans)
+    m = n * n_paths
+    path_of = np.repeat(np.arange(n_paths), n)
+    paths = _Paths([pl.path for pl in plans], path_of)
+    v_target = np.tile(targets, n_paths)
     prog = np.zeros((m, SIM_STEPS + 1))
     vel = np.zeros((m, SIM_STEPS + 1))
     poses = np.zeros((m, SIM_STEPS + 1, 3))
-    for pl, r in zip(plans, rows):
-        prog[r, 0] = pl.s_init
-        poses[r, 0] = pl.path.interpolate(np.array([pl.s_init]))[0]
+    prog[:, 0] = np.array([pl.s_init for pl in plans])[path_of]
+    poses[:, 0] = paths.interpolate(prog[:, 0])
     vel[:, 0] = v0
     lead = np.zeros((m, SIM_STEPS + 1, 3))  # progress, velocity, rear length
-    free = np.array([[pl.path.length, 0.0, ego.length_m / 2] for pl in plans])
+    free = np.array([[pl.path.length, 0.0, ego.length_m / 2] for pl in plans])[path_of]  # nothing ahead
     hl_e, hw_e = ego.length_m / 2, ego.width_m / 2
+    rings = sorted({ri for pl in plans for ri in pl.rings})  # red lights meeting some path's corridor
+    ring_prog = np.full((n_paths, len(rings)), np.nan)  # NaN: not on that path (never ahead)
+    for i, pl in enumerate(plans):
+        ring_prog[i, np.searchsorted(rings, pl.rings)] = pl.ring_prog
     a, b, g0, hw = params.accel_max_mps2, params.decel_max_mps2, params.min_gap_m, params.headway_s
+    rows = np.arange(m)
     for t in range(1, SIM_STEPS + 1):
         if t % params.leading_agent_update != 0:
             lead[:, t] = lead[:, t - 1]
         else:
-            ego_poses = poses[:, t - 1]
-            ego_c = ego_poses[:, :2] + ego.rear_axle_to_center_m * np.stack(
-                [np.cos(ego_poses[:, 2]), np.sin(ego_poses[:, 2])], -1)
             union = np.unique(np.concatenate([pl.members[t] for pl in plans]))
-            d_box = None
-            if union.size:  # (all proposals, union of the paths' corridor objects)
-                centers = objs.centers_at(t, params.forecast_res)[union]
-                d_box = boxes_distance(ego_c[:, None], ego_poses[:, None, 2], hl_e, hw_e, centers[None],
-                                       objs.yaw[union][None], objs.half_length[union][None],
-                                       objs.half_width[union][None])
-            for i, (pl, r) in enumerate(zip(plans, rows)):
-                boxes = pl.members[t]
-                obj_prog = np.concatenate([pl.member_prog[t], pl.ring_prog])
-                if not obj_prog.size:
-                    lead[r, t] = free[i]
-                    continue
-                d = np.empty((n, obj_prog.size))
-                if boxes.size:
-                    d[:, :boxes.size] = d_box[r][:, np.searchsorted(union, boxes)]
-                for k, ri in enumerate(pl.rings):  # 0 with the ego centre inside, else the ring edges' distance
+            nu = union.size
+            if nu + len(rings) == 0:
+                lead[:, t] = free
+            else:
+                ego_poses = poses[:, t - 1]
+                ego_c = ego_poses[:, :2] + ego.rear_axle_to_center_m * np.stack(
+                    [np.cos(ego_poses[:, 2]), np.sin(ego_poses[:, 2])], -1)
+                d = np.empty((m, nu + len(rings)))  # columns: objects (observation order), then red lights
+                obj_prog = np.full((n_paths, nu + len(rings)), np.nan)
+                obj_prog[:, nu:] = ring_prog
+                for i, pl in enumerate(plans):
+                    obj_prog[i, np.searchsorted(union, pl.members[t])] = pl.member_prog[t]
+                for c, ri in enumerate(rings):  # 0 with the ego centre inside, else the ring edges' distance
                     ring = objs.red_rings[ri]
-                    d_edges = segments_box_distance(ring[None], np.roll(ring, -1, axis=0)[None], ego_c[r, None],
-                                                    ego_poses[r, None, 2], hl_e, hw_e).min(1)
-                    d[:, boxes.size + k] = np.where(points_in_polygon(ego_c[r], ring), 0.0, d_edges)
-                speeds = np.concatenate([objs.speed[boxes], np.zeros(len(pl.rings))])
-                yaws = np.concatenate([objs.yaw[boxes], np.zeros(len(pl.rings))])
+                    d_edges = segments_box_distance(ring[None], np.roll(ring, -1, axis=0)[None], ego_c[:, None],
+                                                    ego_poses[:, None, 2], hl_e, hw_e).min(1)
+                    d[:, nu + c] = np.where(points_in_polygon(ego_c, ring), 0.0, d_edges)
                 # per proposal: the nearest object whose centroid is ahead of its last progress (first on ties)
-                cur = prog[r, t - 1]
-                ahead = obj_prog[None, :] > cur[:, None]
+                cur = prog[:, t - 1]
+                with np.errstate(invalid="ignore"):
+                    ahead = obj_prog[path_of] > cur[:, None]
+                if nu:
+                    d[:, :nu] = _nearest_box_distances(ego_c, ego_poses[:, 2], hl_e, hw_e, objs, union,
+                                                       objs.centers_at(t, params.forecast_res)[union], ahead[:, :nu],
+                                                       np.where(ahead[:, nu:], d[:, nu:], np.inf).min(1, initial=np.inf))
+                speeds = np.concatenate([objs.speed[union], np.zeros(len(rings))])
+                yaws = np.concatenate([objs.yaw[union], np.zeros(len(rings))])
                 k = np.argmin(np.where(ahead, d, np.inf), axis=1)
                 any_ahead = ahead.any(axis=1)
-                rel = yaws[k] - ego_poses[r, 2]
+                rel = yaws[k] - ego_poses[:, 2]
                 moving = speeds[k] > 0  # agents only; static objects and red lights stand still
                 v_lead = np.where(moving, speeds[k] * np.cos(np.arctan2(np.sin(rel), np.cos(rel))), 0.0)
-                lead[r, t] = np.where(any_ahead[:, None],
-                                      np.stack([cur + d[np.arange(n), k], v_lead, np.zeros(n)], -1), free[i])
+                lead[:, t] = np.where(any_ahead[:, None], np.stack([cur + d[rows, k], v_lead, np.zeros(m)], -1),
+                                      free)
         x, v = prog[:, t - 1], vel[:, t - 1]
         x_lead, v_lead, l_rear = lead[:, t, 0], lead[:, t, 1], lead[:, t, 2]
         s_star = g0 + v * hw + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
@@ -302,9 +333,26 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
         v_dot = np.clip(v_dot, -b, a)
         prog[:, t] = x + SIM_DT_S * v
         vel[:, t] = v + SIM_DT_S * v_dot
-        for pl, r in zip(plans, rows):
-            poses[r, t] = pl.path.interpolate(prog[r, t])
+        poses[:, t] = paths.interpolate(prog[:, t])
     return poses
+
+
+def _nearest_box_distances(ego_c: np.ndarray, ego_yaw: np.ndarray, hl_e: float, hw_e: float, objs: _Objects,
+                           union: np.ndarray, centers: np.ndarray, ahead: np.ndarray, bound: np.ndarray) -> np.ndarray:
+    """(M, U) exact ego-box to object-box distances where an object ahead could be a proposal's nearest, inf
+    elsewhere: the centre distance bounds a box distance from above, minus both circumradii from below, so only
+    objects whose lower bound reaches the row's smallest upper bound (or ``bound``, the red lights' distance) are
+    measured; the others are certainly farther than the nearest one (1e-6 m slack for rounding)."""
+    dc = np.hypot(ego_c[:, None, 0] - centers[None, :, 0], ego_c[:, None, 1] - centers[None, :, 1])  # (M, U)
+    ub = np.minimum(np.where(ahead, dc, np.inf).min(1), bound)
+    lb = dc - np.hypot(objs.half_length[union], objs.half_width[union])[None] - np.hypot(hl_e, hw_e)
+    r, c = np.nonzero(ahead & (lb <= ub[:, None] + 1e-6))
+    out = np.full(dc.shape, np.inf)
+    if r.size:
+        u = union[c]
+        out[r, c] = boxes_distance(ego_c[r], ego_yaw[r], hl_e, hw_e, centers[c], objs.yaw[u], objs.half_length[u],
+                                   objs.half_width[u])
+    return out
 
 
 def _centroid(ring: np.ndarray) -> np.ndarray:
