@@ -231,6 +231,7 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
         return json.loads(result.read_text())
     torch.set_num_threads(a["threads"])
     from dawam import evaluate as ev
+    from dawam.evaluate import selection_rules
 
     if ev.CONTEXT_CACHE is None:  # this worker process evaluates every run on the same scenes: build contexts once
         ev.CONTEXT_CACHE = {}
@@ -244,7 +245,7 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
     train_s = time.perf_counter() - t0
     model, cfg, vocab = load_run(run_dir, "best")
     best = json.loads((run_dir / "best.json").read_text())
-    rules = {"argmax_s": 0.0, f"prior_w{a['prior_weight']:g}": a["prior_weight"]}
+    rules = selection_rules([0.0, a["prior_weight"]])
     sources = {"test": _scene_pdms(model, cfg, vocab, d / "shards", "test", rules),
                "val": _scene_pdms(model, cfg, vocab, d / "shards", "val", rules)}
     if a.get("av2_shards"):

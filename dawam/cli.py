@@ -47,9 +47,16 @@ def _cmd_train(args: argparse.Namespace) -> int:
 
 def _cmd_eval(args: argparse.Namespace) -> int:
     from dawam.data import open_label_table
-    from dawam.evaluate import evaluate
+    from dawam.evaluate import evaluate, selection_rules
     from dawam_core.io import atomic_write_json, atomic_write_text, sha256_file
 
+    rules = None
+    if args.prior_weights is not None:
+        try:
+            rules = selection_rules(float(w) for w in args.prior_weights.split(","))
+        except ValueError as e:
+            raise ValueError(f"--prior-weights {args.prior_weights!r}: expected comma-separated finite weights "
+                             f"(e.g. 0,1): {e}") from None
     model, cfg, vocab = load_run(args.run, args.checkpoint, args.device)
     shards = (args.shards or Path(cfg.data.shards)).resolve()
     label_table = None
@@ -60,7 +67,7 @@ def _cmd_eval(args: argparse.Namespace) -> int:
             label_table = None
     res = evaluate(model, shards, args.split, vocab, image_hw=cfg.model.image_hw,
                    num_candidates=args.num_candidates, device=args.device, max_scenes=args.max_scenes,
-                   label_table=label_table)
+                   label_table=label_table, selection_rules=rules)
     out = args.out or (Path(args.run) / f"eval_{args.split}")
     atomic_write_text(out / "per_scene.csv", res.csv_text())
     atomic_write_json(out / "table.json", {"table": res.table, "num_scenes": res.num_scenes,
@@ -154,6 +161,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--out", type=Path, default=None, help="output folder (default RUN/eval_SPLIT)")
     p.add_argument("--no-label-table", action="store_true",
                    help="compute the oracle-vocabulary baseline by scoring instead of reading the label stage")
+    p.add_argument("--prior-weights", default=None, metavar="W[,W...]",
+                   help="compare selection rules on the same model: plan with argmax(s_hat + w log p_proposal) for "
+                        "each w (0 = the paper's argmax s_hat), reported as argmax_s / prior_wW (default: the "
+                        "model's plan_prior_weight only, reported as dawam)")
     p.set_defaults(func=_cmd_eval)
 
     p = add("plan", "Plan one scene: chosen trajectory, every candidate's factors and utility (JSON), latency.")

@@ -71,6 +71,20 @@ class EvalResult:
         return buf.getvalue()
 
 
+def selection_rules(prior_weights) -> dict[str, float]:
+    """``{name: w}`` for :func:`evaluate`'s ``selection_rules``: ``argmax_s`` for w = 0 (the paper's rule), else
+    ``prior_w<w>``."""
+    rules: dict[str, float] = {}
+    for w in prior_weights:
+        w = float(w)
+        if not np.isfinite(w):
+            raise ValueError(f"selection rule weight {w} is not finite")
+        rules["argmax_s" if w == 0 else f"prior_w{w:g}"] = w
+    if not rules:
+        raise ValueError("no selection rule weights given")
+    return rules
+
+
 @torch.no_grad()
 def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | None, vocab: np.ndarray, *,
              image_hw: tuple[int, int], num_candidates: int | None = None, batch_size: int = 16,

@@ -312,9 +312,10 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
                 with np.errstate(invalid="ignore"):
                     ahead = obj_prog[path_of] > cur[:, None]
                 if nu:
+                    ring_d = np.where(ahead[:, nu:], d[:, nu:], np.inf).min(1, initial=np.inf)
                     d[:, :nu] = _nearest_box_distances(ego_c, ego_poses[:, 2], hl_e, hw_e, objs, union,
                                                        objs.centers_at(t, params.forecast_res)[union], ahead[:, :nu],
-                                                       np.where(ahead[:, nu:], d[:, nu:], np.inf).min(1, initial=np.inf))
+                                                       ring_d)
                 speeds = np.concatenate([objs.speed[union], np.zeros(len(rings))])
                 yaws = np.concatenate([objs.yaw[union], np.zeros(len(rings))])
                 k = np.argmin(np.where(ahead, d, np.inf), axis=1)
