@@ -194,6 +194,37 @@ def test_grid_matches_brute_force_on_nonconvex_polygons():
         np.testing.assert_array_equal(grid.in_any(p[:, 0], p[:, 1], sub), points_in_polygon(p, ring))
 
 
+def test_grid_edge_cells_equal_a_brute_force_box_test():
+    """The cells an edge touches (enumerated per column) are exactly those of a segment-vs-square SAT over every
+    cell of the edge's bounding box: on grid lines, near-vertical, horizontal, zero-length and long diagonal edges."""
+    rng = np.random.default_rng(7)
+    n = 600
+    scale = 10.0 ** rng.integers(0, 3, (n, 1))  # many end points on grid lines
+    a = np.round(rng.uniform(-25, 25, (n, 2)) * scale) / scale
+    step = np.stack([rng.choice([0.0, 1e-13, 1e-10, 1e-7, 1e-3, 0.5, 3.0, 17.0], n) * rng.choice([-1, 1], n),
+                     np.round(rng.uniform(-20, 20, n) * scale[:, 0]) / scale[:, 0]], -1)
+    swap = rng.random(n) < 0.5
+    step[swap] = step[swap][:, ::-1]
+    b = a + step
+    grid = PolygonGrid(PolygonSet.from_rings([rect(-30, -30, 30, 30)]), cell_m=0.5)
+    e, cell = grid._touched_cells(a, b)
+    got = set(zip(e.tolist(), cell.tolist()))
+    h, want = grid.cell_m, set()
+    for i in range(n):
+        lo = np.floor((np.minimum(a[i], b[i]) - [grid.x0, grid.y0] - 1e-9) / h).astype(int)
+        hi = np.floor((np.maximum(a[i], b[i]) - [grid.x0, grid.y0] + 1e-9) / h).astype(int)
+        lo, hi = np.maximum(lo, 0), np.minimum(hi, [grid.nx - 1, grid.ny - 1])
+        iy, ix = np.mgrid[lo[1]:hi[1] + 1, lo[0]:hi[0] + 1]
+        nrm = np.array([-(b[i, 1] - a[i, 1]), b[i, 0] - a[i, 0]])
+        corners = np.stack([grid.x0 + (ix[..., None] + [0, 1, 0, 1]) * h - a[i, 0],
+                            grid.y0 + (iy[..., None] + [0, 0, 1, 1]) * h - a[i, 1]], -1)
+        proj = corners @ nrm
+        tol = 1e-9 * (np.abs(nrm).sum() + 1.0)
+        touch = (proj.min(-1) <= tol) & (proj.max(-1) >= -tol)
+        want |= {(i, int(c)) for c in (iy * grid.nx + ix)[touch]}
+    assert got == want
+
+
 @pytest.mark.parametrize("gap,expected", [(3.0, 0.5), (7.0, 0.0), (1.0, 1.0)])
 def test_oncoming_lane_driving_ddc(gap, expected):
     # The box centre (x = 1.461 + t m at 10 m/s) crosses an off-route lane piece of length ``gap``.

@@ -26,7 +26,7 @@ from typing import Callable
 import fcl
 import numpy as np
 
-from pipeline.pdm.geometry import FL, FR, EgoBoxes, box_corners, segment_intersects_box
+from pipeline.pdm.geometry import FL, FR, EgoBoxes, _expand, box_corners, segment_intersects_box
 
 FCL_BOX_HEIGHT_M = 2.0  # one height for every box: the 3-D overlap is exactly the 2-D one
 _MARGIN_M = 1e-6
@@ -239,11 +239,6 @@ class AgentTracks:
             out[2][w] = hi_x[fr].max(0) + r
             out[3][w] = hi_y[fr].max(0) + r
         return tuple(out)
-
-
-def _expand(counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    owner = np.repeat(np.arange(len(counts)), counts)
-    return owner, np.arange(owner.size) - (np.cumsum(counts) - counts)[owner]
 
 
 def _cluster_order(ego: EgoBoxes) -> np.ndarray:

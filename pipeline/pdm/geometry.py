@@ -265,6 +265,7 @@ class PolygonSet:
 
 _UNKNOWN, _IN, _OUT, _MIXED = 0, 1, 2, 3
 _BBOX_PAD_M = 1e-6
+_COLUMN_SLACK_M = 1e-4  # widening of the per-column candidate cells of an edge (far above rounding; a superset only)
 
 
 class PolygonGrid:
@@ -329,24 +330,40 @@ class PolygonGrid:
         """(edge index, cell) pairs whose closed square the segment a-b touches (exact segment-vs-square SAT,
         widened by 1e-9 m).
 
-        All edges at once: each edge's bounding-box cell range is expanded into (edge, cell) pairs, and the one
-        remaining separating axis (the edge normal) is tested for every pair in one vectorised pass.
+        All edges at once: each edge's cells are enumerated column by column (the segment's y-range over the
+        column's x-range, widened by ``_COLUMN_SLACK_M``: a superset of the touched cells, about twice the
+        segment's length in cells instead of its whole bounding box), and the one remaining separating axis (the
+        edge normal) is tested for every pair in one vectorised pass; the bounding-box axes hold by construction.
         """
         h, eps = self.cell_m, 1e-9
         if len(a) == 0:
             return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        lo = np.floor((np.minimum(a, b) - [self.x0, self.y0] - eps) / h).astype(np.int64)
-        hi = np.floor((np.maximum(a, b) - [self.x0, self.y0] + eps) / h).astype(np.int64)
+        origin = np.array([self.x0, self.y0])
+        lo = np.floor((np.minimum(a, b) - origin - eps) / h).astype(np.int64)
+        hi = np.floor((np.maximum(a, b) - origin + eps) / h).astype(np.int64)
         lo = np.maximum(lo, 0)
         hi = np.minimum(hi, [self.nx - 1, self.ny - 1])
         wx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
         wy = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
-        e, j = _expand(wx * wy)
+        e, j = _expand(np.where(wy > 0, wx, 0))  # (edge, column) pairs
         if e.size == 0:
             return e, e
-        ix = lo[e, 0] + j % wx[e]
-        iy = lo[e, 1] + j // wx[e]
+        ix = lo[e, 0] + j
         d = b - a
+        # the segment's y-range over the column's (slack-widened) x-range
+        x_lo = np.maximum(self.x0 + ix * h - _COLUMN_SLACK_M, np.minimum(a[e, 0], b[e, 0]))
+        x_hi = np.minimum(self.x0 + (ix + 1) * h + _COLUMN_SLACK_M, np.maximum(a[e, 0], b[e, 0]))
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+            slope = d[e, 1] / d[e, 0]
+            vertical = ~np.isfinite(slope) | (np.abs(d[e, 0]) < 1e-12)  # the whole y-range
+            y0 = np.where(vertical, np.minimum(a[e, 1], b[e, 1]), a[e, 1] + slope * (x_lo - a[e, 0]))
+            y1 = np.where(vertical, np.maximum(a[e, 1], b[e, 1]), a[e, 1] + slope * (x_hi - a[e, 0]))
+        iy_lo = np.maximum(np.floor((np.minimum(y0, y1) - self.y0 - _COLUMN_SLACK_M) / h).astype(np.int64),
+                           lo[e, 1])
+        iy_hi = np.minimum(np.floor((np.maximum(y0, y1) - self.y0 + _COLUMN_SLACK_M) / h).astype(np.int64),
+                           hi[e, 1])
+        c, k = _expand(np.maximum(iy_hi - iy_lo + 1, 0))  # (column pair, row) pairs
+        e, ix, iy = e[c], ix[c], iy_lo[c] + k
         nrm = np.stack([-d[:, 1], d[:, 0]], -1)[e]  # (P, 2)
         cx0 = self.x0 + ix * h - a[e, 0]
         cy0 = self.y0 + iy * h - a[e, 1]
