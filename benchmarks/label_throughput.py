@@ -39,7 +39,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline.formats.shard import stored_world  # noqa: E402
 from pipeline.pdm import build_context, score  # noqa: E402
+from pipeline.pdm.score import with_reference  # noqa: E402
 from pipeline.types import PACIFICA, EgoSpec, PlainScene  # noqa: E402
 
 AV2_DEFAULT = Path(__file__).resolve().parents[1].parent / "shared" / "data" / "av2"
@@ -265,6 +267,17 @@ def measure(scene: PlainScene, ego: EgoSpec, cands: np.ndarray, repeat: int) -> 
         row["total"] = c2 - c0
         rows.append(row)
     med = {k: float(np.median([r[k] for r in rows])) for k in rows[0]}
+    # The context of the same scene as read from a shard written by convert, whose PDM-Closed reference is stored
+    # (planned once per scene at convert time): what label, mine and eval pay per scene.
+    stored = with_reference(stored_world(scene), ego)
+    build_context(stored, ego=ego)
+    cached = []
+    for _ in range(repeat):
+        c0 = time.process_time()
+        build_context(stored, ego=ego)
+        cached.append(time.process_time() - c0)
+    med["context_cached"] = float(np.median(cached))
+    med["total_cached"] = med["total"] - med["context"] + med["context_cached"]
     tracemalloc.start()
     lab = score(build_context(scene, ego=ego), cands)
     med["peak_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
@@ -275,8 +288,10 @@ def measure(scene: PlainScene, ego: EgoSpec, cands: np.ndarray, repeat: int) -> 
 
 def label_table(kinds: dict[str, list[tuple[PlainScene, EgoSpec]]], ks: list[int], repeat: int) -> None:
     print(f"seconds per scene (CPU, one core, median of {repeat}); split: " + " / ".join(STAGES))
+    print("ctx(conv) / s/sc(conv): the context and total with the PDM-Closed reference stored by convert (the label, "
+          "mine and eval stages on convert's shards)")
     head = f"{'kind':<18}{'K':>6} " + "".join(f"{s[:7]:>9}" for s in STAGES) + f"{'s/scene':>9}{'cand/s':>9}" \
-        f"{'peak MB':>9}{'FCL':>7}"
+        f"{'peak MB':>9}{'FCL':>7}{'ctx(conv)':>10}{'s/sc(conv)':>11}"
     print(head)
     for name, scenes in kinds.items():
         for k in ks:
@@ -286,7 +301,8 @@ def label_table(kinds: dict[str, list[tuple[PlainScene, EgoSpec]]], ks: list[int
                 per.append(measure(scene, ego, cands, repeat if k <= 4096 else max(1, (repeat + 1) // 2)))
             m = {key: float(np.mean([p[key] for p in per])) for key in per[0]}
             print(f"{name:<18}{k:>6} " + "".join(f"{m[s]:9.4f}" for s in STAGES)
-                  + f"{m['total']:9.4f}{k / m['total']:9.0f}{m['peak_mb']:9.1f}{m['fcl_calls']:7.0f}", flush=True)
+                  + f"{m['total']:9.4f}{k / m['total']:9.0f}{m['peak_mb']:9.1f}{m['fcl_calls']:7.0f}"
+                  + f"{m['context_cached']:10.4f}{m['total_cached']:11.4f}", flush=True)
 
 
 def worker_scaling(num_scenes: int, k: int) -> None:

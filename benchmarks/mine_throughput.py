@@ -22,6 +22,7 @@ for _v in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXP
 os.environ.setdefault("DAWAM_NO_PROGRESS", "1")
 
 import argparse  # noqa: E402
+import dataclasses  # noqa: E402
 import sys  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -45,8 +46,9 @@ from bank.augment import augment_experts  # noqa: E402
 from bank.io import write_bank  # noqa: E402
 from bank.retrieval import Retriever  # noqa: E402
 from bank.schema import SourceKind  # noqa: E402
-from pipeline.formats.shard import iter_shard, list_shards, write_shard_dir  # noqa: E402
+from pipeline.formats.shard import iter_shard, list_shards, stored_world, write_shard_dir  # noqa: E402
 from pipeline.mining import MineConfig  # noqa: E402
+from pipeline.pdm.score import with_reference  # noqa: E402
 from pipeline.stages.mine import run_mine  # noqa: E402
 
 SCENARIOS = ("straight", "lane_change", "curve", "turn_left", "turn_right", "junction_straight", "stop_behind",
@@ -54,11 +56,14 @@ SCENARIOS = ("straight", "lane_change", "curve", "turn_left", "turn_right", "jun
 SPLIT = ("retrieval", "context", "simulation", "map", "collision", "ttc", "aggregation", "rest")
 
 
-def synthetic_shards(root: Path, num_scenes: int, per_shard: int = 8) -> Path:
-    """A shard directory of ``num_scenes`` synthetic scenes, ``per_shard`` per shard (one log each)."""
+def synthetic_shards(root: Path, num_scenes: int, per_shard: int = 8, pdm_reference: bool = True) -> Path:
+    """A shard directory of ``num_scenes`` synthetic scenes, ``per_shard`` per shard (one log each); with
+    ``pdm_reference`` each scene's PDM-Closed reference is stored as ``convert`` stores it."""
     groups, total, i = [], 0, 0
     while total < num_scenes:
         sc = synth_scenes(SCENARIOS[i % len(SCENARIOS)], index=i)[:min(per_shard, num_scenes - total)]
+        if pdm_reference:
+            sc = [dataclasses.replace(s, world=with_reference(stored_world(s.world), s.ego_spec)) for s in sc]
         groups.append(("train", f"synth_{i:04d}", sc))
         total += len(sc)
         i += 1
@@ -159,12 +164,16 @@ def main() -> None:
     ap.add_argument("--workers", action="store_true", help="also compare 1 vs 2 workers (wall time)")
     ap.add_argument("--workers-only", action="store_true")
     ap.add_argument("--workers-scenes", type=int, default=960)
+    ap.add_argument("--no-pdm-reference", action="store_true",
+                    help="shards without the PDM-Closed reference convert stores (mining then plans it per scene)")
     args = ap.parse_args()
 
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
         if not args.workers_only:
-            shard_dir = args.shards or synthetic_shards(root / "shards", args.scenes)
+            shard_dir = args.shards or synthetic_shards(root / "shards", args.scenes,
+                                                        pdm_reference=not args.no_pdm_reference)
+            print(f"PDM-Closed reference: {'planned by mining' if args.no_pdm_reference else 'stored by convert'}")
             n_bank = dense_bank(shard_dir, root / "bank", args.bank)
             timers = _Timers()
             cfg = MineConfig(max_retrieved=args.max_retrieved, force=True)

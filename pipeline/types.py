@@ -286,6 +286,9 @@ class LogSegment:
         return float(self.pose_time_ns[-1] - self.pose_time_ns[0]) * 1e-9 if len(self.pose_time_ns) else 0.0
 
 
+REFERENCE_POSES: Final[int] = 41  # PDM-Closed's trajectory in a PlainScene: 0 .. 4 s at 0.1 s
+
+
 @dataclass(frozen=True)
 class PlainScene:
     """The world state of one scene as plain arrays: the label stage's input and a supported interchange format.
@@ -308,6 +311,11 @@ class PlainScene:
         red_light_on: (F, L) bool, the light is red at 0.1 s frame f (zero-order hold of the source's states).
         speed_limit_mps: () float, the speed limit of the ego's starting lane (NaN = unknown: PDM-Closed's reference
             then uses its fallback speed; optional key).
+        reference_poses: (41, 3) float64 PDM-Closed's trajectory for this scene (rear-axle poses at 0 .. 4 s in the
+            labeler's local frame, the t0 rear-axle frame), planned once by ``convert`` and reused by every labeler
+            call whose ``reference_key`` matches (:func:`pipeline.pdm.score.reference_key`); (0, 3) = none
+            (optional key).
+        reference_key: () str, what ``reference_poses`` was planned for (labeler version, mode, ego footprint).
     """
 
     ego: np.ndarray
@@ -324,6 +332,8 @@ class PlainScene:
     red_light_ids: np.ndarray = field(default_factory=lambda: np.zeros(0, "<U1"))
     red_light_on: np.ndarray = field(default_factory=lambda: np.zeros((AGENT_FRAMES, 0), bool))
     speed_limit_mps: np.ndarray = field(default_factory=lambda: np.array(np.nan))
+    reference_poses: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    reference_key: np.ndarray = field(default_factory=lambda: np.array(""))
 
     KEYS: tuple[str, ...] = (
         "ego",
@@ -338,7 +348,8 @@ class PlainScene:
         "route_lane_ids",
         "centerline",
     )
-    OPTIONAL_KEYS: tuple[str, ...] = ("red_light_ids", "red_light_on", "speed_limit_mps")
+    OPTIONAL_KEYS: tuple[str, ...] = ("red_light_ids", "red_light_on", "speed_limit_mps", "reference_poses",
+                                      "reference_key")
 
     def to_arrays(self) -> dict[str, np.ndarray]:
         """The required keys, plus the optional ones when they hold anything."""
@@ -347,6 +358,9 @@ class PlainScene:
             out.update(red_light_ids=self.red_light_ids, red_light_on=self.red_light_on)
         if np.isfinite(self.speed_limit_mps):
             out["speed_limit_mps"] = np.asarray(self.speed_limit_mps, np.float64)
+        if len(self.reference_poses):
+            out.update(reference_poses=np.asarray(self.reference_poses, np.float64),
+                       reference_key=np.asarray(self.reference_key, str))
         return out
 
     @classmethod
@@ -361,6 +375,8 @@ class PlainScene:
         red_on = np.asarray(arrays["red_light_on"]) if "red_light_on" in arrays else \
             np.zeros((vals["agent_states"].shape[0] if vals["agent_states"].ndim == 3 else AGENT_FRAMES, 0), bool)
         limit = np.asarray(arrays["speed_limit_mps"], np.float64) if "speed_limit_mps" in arrays else np.array(np.nan)
+        ref = np.asarray(arrays["reference_poses"]) if "reference_poses" in arrays else np.zeros((0, 3))
+        ref_key = np.asarray(arrays["reference_key"]) if "reference_key" in arrays else np.array("")
         n = vals["agent_tokens"].shape[0]
         checks = [
             ("ego", vals["ego"].shape == (7,)),
@@ -376,14 +392,18 @@ class PlainScene:
             ("red_light_on", red_on.ndim == 2 and red_on.shape[1] == red_ids.shape[0]
              and red_on.dtype.kind in "bui" and (not has_lights or red_on.shape[0] >= 1)),
             ("speed_limit_mps", limit.shape == () and (np.isnan(limit) or 0 < limit < 100)),
+            ("reference_poses", ref.shape in ((0, 3), (REFERENCE_POSES, 3)) and ref.dtype.kind == "f"),
+            ("reference_key", ref_key.shape == () and ref_key.dtype.kind == "U"
+             and (ref.size == 0) == (str(ref_key) == "")),
         ]
         bad = [k for k, ok in checks if not ok]
         if bad:
-            vals_all = {**vals, "red_light_ids": red_ids, "red_light_on": red_on, "speed_limit_mps": limit}
+            vals_all = {**vals, "red_light_ids": red_ids, "red_light_on": red_on, "speed_limit_mps": limit,
+                        "reference_poses": ref, "reference_key": ref_key}
             shapes = {k: vals_all[k].shape for k in bad}
             raise ValueError(f"{source}: bad shapes for {shapes}")
-        for k in ("ego", "agent_states", "map_poly_xy", "centerline"):
-            arr = vals[k]
+        for k in ("ego", "agent_states", "map_poly_xy", "centerline", "reference_poses"):
+            arr = vals[k] if k != "reference_poses" else ref
             if k == "agent_states":
                 arr = arr[vals["agent_valid"]]
             if not np.all(np.isfinite(arr)):
@@ -407,6 +427,8 @@ class PlainScene:
             red_light_ids=red_ids.astype(str),
             red_light_on=red_on.astype(bool),
             speed_limit_mps=limit,
+            reference_poses=ref.astype(np.float64),
+            reference_key=np.array(str(ref_key)),
         )
 
     def polygon(self, m: int) -> np.ndarray:

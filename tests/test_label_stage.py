@@ -140,3 +140,53 @@ def test_a_new_labeler_version_relabels_instead_of_resuming(shard_dir, tmp_path,
     newer = run_label(shard_dir / "shards", shard_dir / "vocab.npy", out, LabelStageConfig())
     assert newer["labeler_version"] == LABELER_VERSION + 1
     assert len(keys()) == 2 and not set(keys()) & set(first)  # every shard relabelled under a new key
+
+
+def test_references_planned_by_convert_give_the_same_labels(tmp_path):
+    """convert stores each scene's PDM-Closed reference (v1, the scene's footprint); label reuses it and writes the
+    same bytes as planning it itself, also where it must plan anyway (v2, another footprint)."""
+    from pipeline.formats.shard import iter_shard
+    from pipeline.pdm.score import build_context, reference_key, score
+
+    logs = tmp_path / "logs"
+    assert pipe_main(["synth", "--out", str(logs), "--logs", "2", "--duration-s", "8", "--image-width", "64",
+                      "--image-height", "32", "--scenarios", "stop_behind,junction_straight"]) == 0
+    for name, flag in (("cached", []), ("planned", ["--no-pdm-reference"])):
+        assert pipe_main(["convert", str(logs), "--out", str(tmp_path / name), *flag]) == 0
+    cached = [s for p in sorted((tmp_path / "cached").rglob("*.tar")) for s in iter_shard(p)]
+    planned = [s for p in sorted((tmp_path / "planned").rglob("*.tar")) for s in iter_shard(p)]
+    assert cached and all(s.world.reference_poses.shape == (41, 3) for s in cached)
+    assert all(str(s.world.reference_key) == reference_key(s.ego_spec, "v1") for s in cached)
+    assert all(s.world.reference_poses.shape == (0, 3) for s in planned)
+    vocab = tmp_path / "vocab.npy"
+    np.save(vocab, np.stack([s.expert_future for s in planned[::3]]).astype(np.float32))
+    cands = np.load(vocab).astype(np.float64)
+    for a, b in zip(cached, planned):  # every float64 bit (the stage stores float32)
+        assert np.array_equal(score(build_context(a.world, ego=a.ego_spec), cands).matrix(np.float64),
+                              score(build_context(b.world, ego=b.ego_spec), cands).matrix(np.float64), equal_nan=True)
+    for extra in ([], ["--mode", "v2"], ["--ego", "pacifica"]):
+        got = {}
+        for name in ("cached", "planned"):
+            out = tmp_path / f"labels_{name}_{len(extra)}{''.join(extra)}"
+            assert pipe_main(["label", str(tmp_path / name), "--vocab", str(vocab), "--out", str(out), *extra]) == 0
+            got[name] = {str(p.relative_to(out)): p.read_bytes() for p in sorted(out.rglob("*.npy"))}
+        assert got["cached"] and got["cached"] == got["planned"], extra
+
+
+def test_a_damaged_stored_reference_is_refused_naming_the_field(tmp_path):
+    from pipeline.formats.shard import ShardError, decode_scene, encode_scene
+    from pipeline.pdm.score import with_reference
+    from pipeline.scenes import cut_scenes
+    from tests.conftest import make_straight_log
+
+    scene = cut_scenes(make_straight_log(log_id="a"))[0][0]
+    scene = dataclasses.replace(scene, world=with_reference(scene.world, scene.ego_spec))
+    bad = dataclasses.replace(scene, world=dataclasses.replace(scene.world,
+                                                               reference_poses=scene.world.reference_poses[:5]))
+    with pytest.raises((ShardError, ValueError), match="reference_poses"):
+        decode_scene(encode_scene(bad), "x.tar:0")
+    nan = scene.world.reference_poses.copy()
+    nan[3, 1] = np.nan
+    bad = dataclasses.replace(scene, world=dataclasses.replace(scene.world, reference_poses=nan))
+    with pytest.raises((ShardError, ValueError), match="reference_poses"):
+        decode_scene(encode_scene(bad), "x.tar:0")

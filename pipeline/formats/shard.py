@@ -132,9 +132,13 @@ _NPZ_SPECS: Final[dict[str, tuple[str, tuple[int | None, ...]]]] = {
     "world.red_light_ids": ("U", (None,)),
     "world.red_light_on": ("b", (AGENT_FRAMES, None)),
     "world.speed_limit_mps": ("f8", ()),  # optional: the starting lane's limit (NAVSIM scenes)
+    # optional: PDM-Closed's trajectory planned by convert (float64: the labeler reuses it bit for bit)
+    "world.reference_poses": ("f8", (None, 3)),
+    "world.reference_key": ("U", ()),
 }
 _OPTIONAL_KEYS: Final[frozenset[str]] = frozenset({"world.red_light_ids", "world.red_light_on",
-                                                   "world.speed_limit_mps"})
+                                                   "world.speed_limit_mps", "world.reference_poses",
+                                                   "world.reference_key"})
 
 
 def _check_array(arr: np.ndarray, name: str, where: str) -> None:
@@ -228,6 +232,13 @@ def _check_jpeg(data: bytes) -> str | None:
 
 _SOF_MARKERS: Final[frozenset[int]] = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0xC6, 0xC7, 0xC9, 0xCA, 0xCB, 0xCD,
                                                  0xCE, 0xCF})
+
+
+def stored_world(world: PlainScene) -> PlainScene:
+    """The world exactly as a shard reader will return it (the float32 fields rounded as :func:`encode_scene` stores
+    them): what per-scene work done before writing (``convert``'s PDM-Closed reference) must see."""
+    arrays = {k: v.astype(np.float32) if k in _FLOAT32_WORLD else v for k, v in world.to_arrays().items()}
+    return PlainScene.from_arrays(arrays, source="<scene>")
 
 
 def encode_scene(scene: Scene) -> list[bytes]:

@@ -16,7 +16,7 @@ import numpy as np
 from dawam_core.se2 import rotate_vectors, to_local_xy
 from pipeline.pdm.context import SIM_TIMES_S, Mode, PendingReference, ReferenceInfo, SceneContext, prepare_context
 from pipeline.pdm.evaluate import aggregate, eval_blocks, evaluate_states
-from pipeline.pdm.labels import LabelCol, Labels
+from pipeline.pdm.labels import LABELER_VERSION, LabelCol, Labels
 from pipeline.pdm.reference import PlannerInputs, plan_reference
 from pipeline.pdm.simulate import resample_columns, resample_poses, simulate, simulate_columns
 from pipeline.types import FUTURE_DT_S, PACIFICA, EgoSpec, PlainScene, SceneAgentCol
@@ -38,8 +38,10 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
         ego_history: optional (H, 11) v2 history states in the local frame for HC.
         source: name used in error messages.
 
-    The reference is planned here and simulated and scored together with the first :func:`score` call's
-    candidates (or alone, when ``ctx.reference`` is read first): the same values either way.
+    Without ``reference_poses``, a PDM-Closed trajectory stored in the scene for this footprint and mode
+    (:func:`with_reference`, done by ``convert``) is used, else it is planned here. The reference is simulated and
+    scored together with the first :func:`score` call's candidates (or alone, when ``ctx.reference`` is read
+    first): the same values either way.
     """
     ctx = prepare_context(scene, ego=ego, mode=mode, ego_history=ego_history, source=source)
     origin = ctx.world_from_local
@@ -54,10 +56,31 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
             times = np.concatenate([[0.0], times])
         poses = local[None]
         pending = PendingReference("given", resample_poses(poses, times, SIM_TIMES_S), _solve_reference)
+    elif len(scene.reference_poses) and str(scene.reference_key) == reference_key(ego, mode):
+        # planned once by convert for exactly this scene, footprint and mode: the same poses, bit for bit
+        pending = PendingReference("pdm_closed", np.asarray(scene.reference_poses, np.float64)[None], _solve_reference)
     else:
         poses, _ = plan_reference(ctx, planner_inputs(scene, ctx))
         pending = PendingReference("pdm_closed", poses, _solve_reference)
     return dataclasses.replace(ctx, pending_reference=pending)
+
+
+def reference_key(ego: EgoSpec, mode: Mode) -> str:
+    """What a PDM-Closed trajectory stored in a scene (``PlainScene.reference_poses``) was planned for: the labeler
+    version (any change to the planner or the scorer it selects with bumps it), the mode and the ego footprint."""
+    dims = ",".join(repr(float(v)) for v in (ego.length_m, ego.width_m, ego.rear_axle_to_center_m, ego.wheel_base_m))
+    return f"pdm_closed/labeler{LABELER_VERSION}/{mode}/{dims}"
+
+
+def with_reference(scene: PlainScene, ego: EgoSpec = PACIFICA, mode: Mode = "v1") -> PlainScene:
+    """``scene`` with PDM-Closed's trajectory planned and stored (``reference_poses``, ``reference_key``), so that
+    later :func:`build_context` calls with the same footprint and mode skip the planning. Plan on the scene as it
+    will be read back (e.g. :func:`pipeline.formats.shard.stored_world`): the stored poses are reused as they are."""
+    bare = dataclasses.replace(scene, reference_poses=np.zeros((0, 3)), reference_key=np.array(""))
+    ctx = prepare_context(bare, ego=ego, mode=mode)
+    poses, _ = plan_reference(ctx, planner_inputs(bare, ctx))
+    return dataclasses.replace(bare, reference_poses=np.ascontiguousarray(poses[0], np.float64),
+                               reference_key=np.array(reference_key(ego, mode)))
 
 
 def planner_inputs(scene: PlainScene, ctx: SceneContext) -> PlannerInputs:

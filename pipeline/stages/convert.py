@@ -8,6 +8,10 @@ A log with an ``import-navsim`` sidecar beside it (``X.navsim.json`` next to ``X
 navsim.sidecar`) gives exactly NAVSIM's scenes: one per listed token, t0 at its initial frame, the token as scene id,
 agents, ego status, route and centerline as NAVSIM's metric cache has them (:func:`pipeline.scenes.cut_navsim_scenes`).
 The sidecar is then one of the unit's inputs (a change redoes the log).
+
+Like NAVSIM's metric cache, convert also plans every scene's PDM-Closed EP reference once (``pdm_reference``, on by
+default; :func:`pipeline.pdm.score.with_reference`) and stores it in the shard: label, mine and eval reuse it when
+their footprint and mode match (v1, the scene's own ego), instead of planning it on every call.
 """
 
 from __future__ import annotations
@@ -23,7 +27,7 @@ from dawam_core.config import field_help, manifest_config, to_dict
 from dawam_core.console import eprint
 from dawam_core.io import ArtifactError, safe_name
 from dawam_core.manifest import read_manifest
-from pipeline.formats.shard import SHARD_FORMAT_VERSION, write_shard
+from pipeline.formats.shard import SHARD_FORMAT_VERSION, stored_world, write_shard
 from pipeline.scenes import SceneConfig, cut_navsim_scenes, cut_scenes
 from pipeline.sources.navsim.sidecar import sidecar_path
 from pipeline.stages.runner import Outputs, Unit, run_stage, stage_output, write_stage_manifest
@@ -44,6 +48,10 @@ class ConvertConfig:
     navsim_scenes: bool = field_help(
         "logs with an import-navsim sidecar (X.navsim.json): cut exactly NAVSIM's scenes with its metric-cache route "
         "(off: a scene every stride_s, as for any log)", default=True)
+    pdm_reference: bool = field_help(
+        "plan each scene's PDM-Closed EP reference once (v1, the scene's own ego footprint) and store it in the "
+        "shard: label, mine and eval then reuse it instead of planning it on every call (off: they plan it)",
+        default=True)
 
     def __post_init__(self) -> None:
         for rule in self.splits:
@@ -85,6 +93,7 @@ class _Params:
     stem: str
     scenes_cfg: SceneConfig
     sidecar: Path | None = None
+    pdm_reference: bool = True
 
 
 def _convert_one(params: _Params, out: Outputs) -> dict[str, Any]:
@@ -99,6 +108,11 @@ def _convert_one(params: _Params, out: Outputs) -> dict[str, Any]:
         skipped.update({k: len(v) for k, v in not_cut.items()})
     else:
         scenes, skipped = cut_scenes(log, params.scenes_cfg, split=params.split)
+    if params.pdm_reference:
+        from pipeline.pdm.score import with_reference
+
+        # planned on the world as the shard will return it, so that the labeler can reuse the poses bit for bit
+        scenes = [dataclasses.replace(s, world=with_reference(stored_world(s.world), s.ego_spec)) for s in scenes]
     rel = f"shards/{params.split}/{params.stem}.tar"
     shard = out.path(rel)
     write_shard(shard, scenes)
@@ -159,9 +173,15 @@ def run_convert(inputs: list[str | Path], out_dir: str | Path, cfg: ConvertConfi
         else:
             side = None
         units.append(Unit(name=str(p), record=f"shards/{split}/{stem}.done.json", inputs=inputs,
-                          params=_Params(p, split, stem, cfg.scenes, side), key_extra={"split": split}))
+                          params=_Params(p, split, stem, cfg.scenes, side, cfg.pdm_reference),
+                          key_extra={"split": split}))
     with stage_output(out_dir, "convert"):
-        result = run_stage("convert", out_dir, units, _convert_one, config={"scenes": to_dict(cfg.scenes)},
+        unit_cfg: dict[str, Any] = {"scenes": to_dict(cfg.scenes)}
+        if cfg.pdm_reference:  # the stored references belong to one labeler version
+            from pipeline.pdm.labels import LABELER_VERSION
+
+            unit_cfg["pdm_reference_labeler_version"] = LABELER_VERSION
+        result = run_stage("convert", out_dir, units, _convert_one, config=unit_cfg,
                            format_version=SHARD_FORMAT_VERSION, workers=cfg.workers, backend=cfg.backend,
                            force=cfg.force, unit_word="log")
         rejected = list(result.rejected)
