@@ -156,7 +156,7 @@ def test_references_planned_by_convert_give_the_same_labels(tmp_path):
     cached = [s for p in sorted((tmp_path / "cached").rglob("*.tar")) for s in iter_shard(p)]
     planned = [s for p in sorted((tmp_path / "planned").rglob("*.tar")) for s in iter_shard(p)]
     assert cached and all(s.world.reference_poses.shape == (41, 3) for s in cached)
-    assert all(str(s.world.reference_key) == reference_key(s.ego_spec, "v1") for s in cached)
+    assert all(str(s.world.reference_key) == reference_key(s.world, s.ego_spec, "v1") for s in cached)
     assert all(s.world.reference_poses.shape == (0, 3) for s in planned)
     vocab = tmp_path / "vocab.npy"
     np.save(vocab, np.stack([s.expert_future for s in planned[::3]]).astype(np.float32))
@@ -190,3 +190,13 @@ def test_a_damaged_stored_reference_is_refused_naming_the_field(tmp_path):
     bad = dataclasses.replace(scene, world=dataclasses.replace(scene.world, reference_poses=nan))
     with pytest.raises((ShardError, ValueError), match="reference_poses"):
         decode_scene(encode_scene(bad), "x.tar:0")
+    # a scene edited after planning (an agent moved) never reuses the stale reference: it is planned again
+    from pipeline.pdm.score import build_context
+
+    states = scene.world.agent_states.copy()
+    states[:, :, 0] += 0.5
+    edited = dataclasses.replace(scene.world, agent_states=states)
+    fresh = with_reference(edited, scene.ego_spec)
+    assert str(fresh.reference_key) != str(scene.world.reference_key)
+    np.testing.assert_array_equal(build_context(edited, ego=scene.ego_spec).pending_reference.poses[0],
+                                  fresh.reference_poses)

@@ -7,6 +7,7 @@ in, one array per label out; backs ``dawam-pipeline score-scene``).
 from __future__ import annotations
 
 import dataclasses
+import hashlib
 import time
 from pathlib import Path
 from typing import Any
@@ -56,7 +57,7 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
             times = np.concatenate([[0.0], times])
         poses = local[None]
         pending = PendingReference("given", resample_poses(poses, times, SIM_TIMES_S), _solve_reference)
-    elif len(scene.reference_poses) and str(scene.reference_key) == reference_key(ego, mode):
+    elif len(scene.reference_poses) and str(scene.reference_key) == reference_key(scene, ego, mode):
         # planned once by convert for exactly this scene, footprint and mode: the same poses, bit for bit
         pending = PendingReference("pdm_closed", np.asarray(scene.reference_poses, np.float64)[None], _solve_reference)
     else:
@@ -65,11 +66,18 @@ def build_context(scene: PlainScene, *, ego: EgoSpec = PACIFICA, mode: Mode = "v
     return dataclasses.replace(ctx, pending_reference=pending)
 
 
-def reference_key(ego: EgoSpec, mode: Mode) -> str:
+def reference_key(scene: PlainScene, ego: EgoSpec, mode: Mode) -> str:
     """What a PDM-Closed trajectory stored in a scene (``PlainScene.reference_poses``) was planned for: the labeler
-    version (any change to the planner or the scorer it selects with bumps it), the mode and the ego footprint."""
+    version (any change to the planner or the scorer it selects with bumps it), the mode, the ego footprint and a
+    digest of the scene's own arrays (so a scene edited after planning never reuses a stale reference)."""
     dims = ",".join(repr(float(v)) for v in (ego.length_m, ego.width_m, ego.rear_axle_to_center_m, ego.wheel_base_m))
-    return f"pdm_closed/labeler{LABELER_VERSION}/{mode}/{dims}"
+    h = hashlib.sha256()
+    for k, v in scene.to_arrays().items():
+        if k not in ("reference_poses", "reference_key"):
+            a = np.ascontiguousarray(v)
+            h.update(f"{k}:{a.dtype.str}:{a.shape};".encode())
+            h.update(a.data)
+    return f"pdm_closed/labeler{LABELER_VERSION}/{mode}/{dims}/{h.hexdigest()[:32]}"
 
 
 def with_reference(scene: PlainScene, ego: EgoSpec = PACIFICA, mode: Mode = "v1") -> PlainScene:
@@ -80,7 +88,7 @@ def with_reference(scene: PlainScene, ego: EgoSpec = PACIFICA, mode: Mode = "v1"
     ctx = prepare_context(bare, ego=ego, mode=mode)
     poses, _ = plan_reference(ctx, planner_inputs(bare, ctx))
     return dataclasses.replace(bare, reference_poses=np.ascontiguousarray(poses[0], np.float64),
-                               reference_key=np.array(reference_key(ego, mode)))
+                               reference_key=np.array(reference_key(bare, ego, mode)))
 
 
 def planner_inputs(scene: PlainScene, ctx: SceneContext) -> PlannerInputs:
