@@ -19,6 +19,7 @@ evaluated on them: a held-out source no run trains on, reported separately.
 | action_conditioned (DA-WAM) | (the recipe: action-conditioned futures, mined hard negatives, N = 32) | Table 3 |
 | candidates_1, candidates_8 | model.num_candidates = 1, 8 (DA-WAM has 32) | Table 5 |
 | regularised | DA-WAM + 16 random vocabulary candidates, target smoothing 0.05, jitter 0.2, ego noise 1 | (ours) |
+| rand_cand16, rand_cand32, smooth05, jitter02, egonoise1, unsafe_w4 | DA-WAM + one regulariser alone | (ours) |
 
 Output (``OUT``, default ``DEMO_DIR/ablation``): ``runs/VARIANT/seed_S/`` (the run, and ``result.json`` with the
 per-scene PDMS of every rule and source: a (variant, seed) with a ``result.json`` is done, an interrupted training
@@ -63,6 +64,15 @@ SWEEP: dict[str, dict[str, Any]] = {
 REGULARISED: dict[str, dict[str, Any]] = {
     "regularised": {"augment.random_candidates": 16, "loss.target_smoothing": 0.05, "augment.frame_jitter": 0.2,
                     "augment.ego_noise": 1.0},
+    # the same knobs one at a time (per-knob sweep), plus two more that act on the scorer only: twice the random
+    # vocabulary candidates, and the authors' stage-2 L_score weight of unsafe candidates (argmax ŝ loses mostly
+    # on NC and TTC, i.e. it picks unsafe proposals)
+    "rand_cand16": {"augment.random_candidates": 16},
+    "smooth05": {"loss.target_smoothing": 0.05},
+    "jitter02": {"augment.frame_jitter": 0.2},
+    "egonoise1": {"augment.ego_noise": 1.0},
+    "rand_cand32": {"augment.random_candidates": 32},
+    "unsafe_w4": {"loss.unsafe_score_weight": 4.0},
 }
 VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SWEEP
 LABELS = {
@@ -71,6 +81,9 @@ LABELS = {
     REFERENCE: "action-conditioned + hard negatives (DA-WAM, N = 32)",
     "candidates_1": "DA-WAM, N = 1", "candidates_8": "DA-WAM, N = 8",
     "regularised": "DA-WAM + regularisers (16 random vocabulary candidates, smoothing 0.05, jitter, ego noise)",
+    "rand_cand16": "DA-WAM + 16 random vocabulary candidates", "smooth05": "DA-WAM + target smoothing 0.05",
+    "jitter02": "DA-WAM + frame jitter 0.2", "egonoise1": "DA-WAM + ego noise 1",
+    "rand_cand32": "DA-WAM + 32 random vocabulary candidates", "unsafe_w4": "DA-WAM + unsafe L_score weight 4",
 }
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
