@@ -20,6 +20,7 @@ evaluated on them: a held-out source no run trains on, reported separately.
 | candidates_1, candidates_8 | model.num_candidates = 1, 8 (DA-WAM has 32) | Table 5 |
 | regularised | DA-WAM + 16 random vocabulary candidates, target smoothing 0.05, jitter 0.2, ego noise 1 | (ours) |
 | rand_cand16, rand_cand32, smooth05, jitter02, egonoise1, unsafe_w4 | DA-WAM + one regulariser alone | (ours) |
+| smooth05_egonoise1 | DA-WAM + target smoothing 0.05 + ego noise 1 | (ours) |
 
 Output (``OUT``, default ``DEMO_DIR/ablation``): ``runs/VARIANT/seed_S/`` (the run, and ``result.json`` with the
 per-scene PDMS of every rule and source: a (variant, seed) with a ``result.json`` is done, an interrupted training
@@ -73,6 +74,8 @@ REGULARISED: dict[str, dict[str, Any]] = {
     "egonoise1": {"augment.ego_noise": 1.0},
     "rand_cand32": {"augment.random_candidates": 32},
     "unsafe_w4": {"loss.unsafe_score_weight": 4.0},
+    # the pair of the two knobs that each raised argmax ŝ on validation without lowering the prior-weighted rule
+    "smooth05_egonoise1": {"loss.target_smoothing": 0.05, "augment.ego_noise": 1.0},
 }
 VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SWEEP
 LABELS = {
@@ -84,6 +87,7 @@ LABELS = {
     "rand_cand16": "DA-WAM + 16 random vocabulary candidates", "smooth05": "DA-WAM + target smoothing 0.05",
     "jitter02": "DA-WAM + frame jitter 0.2", "egonoise1": "DA-WAM + ego noise 1",
     "rand_cand32": "DA-WAM + 32 random vocabulary candidates", "unsafe_w4": "DA-WAM + unsafe L_score weight 4",
+    "smooth05_egonoise1": "DA-WAM + target smoothing 0.05 + ego noise 1",
 }
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
