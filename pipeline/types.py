@@ -315,7 +315,8 @@ class PlainScene:
             labeler's local frame, the t0 rear-axle frame), planned once by ``convert`` and reused by every labeler
             call whose ``reference_key`` matches (:func:`pipeline.pdm.score.reference_key`); (0, 3) = none
             (optional key).
-        reference_key: () str, what ``reference_poses`` was planned for (labeler version, mode, ego footprint).
+        reference_key: () str, what ``reference_poses`` was planned for (labeler version, mode, ego footprint, a
+            digest of the scene's arrays).
     """
 
     ego: np.ndarray
