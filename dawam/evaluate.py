@@ -5,7 +5,6 @@ oracle-best vocabulary entry."""
 from __future__ import annotations
 
 import csv
-import dataclasses
 import io
 import time
 from dataclasses import dataclass, field
@@ -24,8 +23,8 @@ from pipeline.types import FUTURE_DT_S, FUTURE_POSES, EgoStatusCol, Observation
 METHODS = ("dawam", "constant_velocity", "expert", "oracle_vocab")
 
 # Opt-in process-wide cache of per-scene PDM contexts (``{(shard dir, scene id, mode): SceneContext}``) for
-# :func:`evaluate` calls that pass no ``context_cache``; None = off. A context depends only on the scene, and building
-# it (PDM-Closed's EP reference above all) is most of an evaluation's time, so a process that evaluates many models on
+# :func:`evaluate` calls that pass no ``context_cache``; None = off. A context depends only on the scene (map grid,
+# agents, and PDM-Closed's EP reference where the shard does not store it), so a process that evaluates many models on
 # the same scenes (benchmarks/ablation.py) sets it to ``{}``. Scores are unchanged (tests/test_train.py).
 CONTEXT_CACHE: dict[tuple[str, str, str], Any] | None = None
 
@@ -95,10 +94,10 @@ def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | 
     """Plan and score every scene of ``split`` (or the first ``max_scenes``). ``camera_crop`` defaults to the
     model's ``cfg.camera_crop`` (``"auto"`` without a model).
 
-    ``selection_rules`` ``{name: w}`` plans every scene once per rule, ``argmax ŝ + w log p_proposal`` (w = 0: the
-    paper's rule), each reported as its own method ``name`` instead of ``"dawam"``; the frames are decoded and each
-    scene's PDM context built once for all of them. ``context_cache`` (else :data:`CONTEXT_CACHE`) keeps the
-    contexts for later calls on the same scenes."""
+    ``selection_rules`` ``{name: w}`` picks every scene's plan once per rule, ``argmax ŝ + w log p_proposal`` (w = 0:
+    the paper's rule), each reported as its own method ``name`` instead of ``"dawam"``; the model runs, the frames are
+    decoded and each scene's PDM context is built once for all of them. ``context_cache`` (else
+    :data:`CONTEXT_CACHE`) keeps the contexts for later calls on the same scenes."""
     from pipeline.pdm import build_context, score
 
     if camera_crop is None:
@@ -124,18 +123,11 @@ def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | 
         plans: list[np.ndarray] = []
         if model is not None:
             inp = batch_inputs([s.obs for s in scenes], image_hw, camera_crop).to(device)
-            base_cfg = model.cfg
-            try:
-                for w in rules.values():
-                    if w is not None:
-                        model.cfg = dataclasses.replace(base_cfg, plan_prior_weight=w)
-                    t0 = time.perf_counter()
-                    out = model.plan(inp, k=num_candidates)
-                    plan_time += time.perf_counter() - t0
-                    plan_count += len(idx)
-                    plans.append(out.trajectory.float().cpu().numpy())
-            finally:
-                model.cfg = base_cfg
+            t0 = time.perf_counter()
+            out = model.plan(inp, k=num_candidates)  # once; each rule reselects from the same scores
+            plan_time += time.perf_counter() - t0
+            plan_count += len(idx)
+            plans = [(out if w is None else out.reselect(w)).trajectory.float().cpu().numpy() for w in rules.values()]
         for b, scene in enumerate(scenes):
             key = (str(Path(shard_dir).resolve()), scene.scene_id, mode)
             ctx = cache.get(key) if cache is not None else None

@@ -487,6 +487,19 @@ def test_propose_and_plan():
     masked = model.plan(inp, cand, valid)
     assert torch.all(masked.index != full.index)
     assert masked.proposal_indices is None
+    # another selection rule picked from the same scores equals planning with that rule
+    import dataclasses
+
+    base = model.cfg
+    for w in (0.0, 1.0, 30.0):
+        model.cfg = dataclasses.replace(base, plan_prior_weight=w)
+        direct = model.plan(inp)
+        again = plan.reselect(w)
+        assert torch.equal(again.index, direct.index) and torch.equal(again.scores, direct.scores)
+        assert torch.equal(again.trajectory, direct.trajectory)
+    model.cfg = base
+    assert not torch.equal(plan.reselect(30.0).scores, plan.reselect(0.0).scores)
+    assert torch.equal(masked.reselect(1.0).index, masked.index)  # given candidates: no prior, masking kept
     with pytest.raises(ValueError, match="top"):
         model.propose(inp, 21)
 

@@ -18,6 +18,7 @@ Training (proposals, labels, negatives, expert matching, losses) is :func:`dawam
 from __future__ import annotations
 
 import copy
+import dataclasses
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -97,12 +98,24 @@ class ModelOutput:
         return torch.sigmoid(self.factor_logits)
 
 
+def selection_scores(utility: torch.Tensor, log_prior: torch.Tensor | None, prior_weight: float,
+                     candidate_valid: torch.Tensor | None) -> torch.Tensor:
+    """(B, N) plan-selection scores: the utility logits s_hat, plus ``prior_weight`` x the proposal log-probability
+    when the candidates were proposed and the weight is > 0; invalid candidates -inf."""
+    scores = utility
+    if log_prior is not None and prior_weight > 0:
+        scores = scores.float() + prior_weight * log_prior
+    if candidate_valid is not None:
+        scores = scores.masked_fill(~candidate_valid, float("-inf"))
+    return scores
+
+
 @dataclass
 class PlanOutput:
     """trajectory (B, T, 3) chosen; index (B,) into candidates; candidates (B, N, T, 3); scores (B, N) the
-    selection scores (utility logits, plus the proposal prior when ``plan_prior_weight`` > 0); utility (B, N) the
-    scorer's utility logits s_hat; factors (B, N, F) probabilities; proposal_indices (B, N) vocabulary indices (None
-    for given candidates)."""
+    selection scores (:func:`selection_scores`); utility (B, N) the scorer's utility logits s_hat; factors (B, N, F)
+    probabilities; proposal_indices (B, N) vocabulary indices (None for given candidates); log_prior (B, N) the
+    proposal module's log-probabilities of proposed candidates (None for given ones); candidate_valid as given."""
 
     trajectory: torch.Tensor
     index: torch.Tensor
@@ -111,6 +124,21 @@ class PlanOutput:
     factors: torch.Tensor
     proposal_indices: torch.Tensor | None
     utility: torch.Tensor | None = None
+    log_prior: torch.Tensor | None = None
+    candidate_valid: torch.Tensor | None = None
+
+    def reselect(self, prior_weight: float) -> PlanOutput:
+        """The plan another selection rule (``plan_prior_weight``) picks from the same candidates and scores: what
+        :meth:`DAWAM.plan` with that weight returns, without running the model again."""
+        scores = selection_scores(self.utility, self.log_prior, prior_weight, self.candidate_valid)
+        trajectory, best = _best(self.candidates, scores)
+        return dataclasses.replace(self, trajectory=trajectory, index=best, scores=scores)
+
+
+def _best(candidates: torch.Tensor, scores: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """The highest-scoring candidate of every scene: (B, T, 3) poses and (B,) indices."""
+    best = scores.argmax(dim=1)
+    return candidates[torch.arange(candidates.shape[0], device=candidates.device), best], best
 
 
 def _as_vocab(vocabulary: torch.Tensor | np.ndarray | None) -> torch.Tensor | None:
@@ -311,20 +339,15 @@ class DAWAM(nn.Module):
         if candidates is None:
             prop = self.propose(enc, k)
             candidates, prop_idx = prop.candidates, prop.indices
-            if self.cfg.plan_prior_weight > 0:
-                prior = torch.gather(torch.log_softmax(prop.logits.float(), -1), 1, prop_idx)
+            prior = torch.gather(torch.log_softmax(prop.logits.float(), -1), 1, prop_idx)
+        if candidate_valid is not None and not bool(candidate_valid.any(dim=1).all()):
+            raise ValueError("plan: every scene needs at least one valid candidate")
         out = self.score(enc, candidates, candidate_valid, with_target=False)
-        scores = out.scores
-        if prior is not None:
-            scores = scores.float() + self.cfg.plan_prior_weight * prior
-        if candidate_valid is not None:
-            if not bool(candidate_valid.any(dim=1).all()):
-                raise ValueError("plan: every scene needs at least one valid candidate")
-            scores = scores.masked_fill(~candidate_valid, float("-inf"))
-        best = scores.argmax(dim=1)
-        rows = torch.arange(candidates.shape[0], device=candidates.device)
-        return PlanOutput(trajectory=candidates[rows, best], index=best, candidates=candidates, scores=scores,
-                          factors=out.factor_probs, proposal_indices=prop_idx, utility=out.scores)
+        scores = selection_scores(out.scores, prior, self.cfg.plan_prior_weight, candidate_valid)
+        trajectory, best = _best(candidates, scores)
+        return PlanOutput(trajectory=trajectory, index=best, candidates=candidates, scores=scores,
+                          factors=out.factor_probs, proposal_indices=prop_idx, utility=out.scores, log_prior=prior,
+                          candidate_valid=candidate_valid)
 
     # ------------------------------------------------------------------ training utilities
     @torch.no_grad()
