@@ -159,7 +159,7 @@ class _Paths:
     """Several paths interpolated in one batch: row ``i`` of a query lies on path ``path_of[i]``."""
 
     def __init__(self, paths: list[_Path], path_of: np.ndarray):
-        self.paths, self.path_of = paths, path_of
+        self.paths = paths
         self.rows = [np.flatnonzero(path_of == i) for i in range(len(paths))]
         self.progress = np.concatenate([p.progress for p in paths])
         self.states = np.concatenate([p.states for p in paths])
@@ -276,7 +276,7 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
     prog[:, 0] = np.array([pl.s_init for pl in plans])[path_of]
     poses[:, 0] = paths.interpolate(prog[:, 0])
     vel[:, 0] = v0
-    lead = np.zeros((m, SIM_STEPS + 1, 3))  # progress, velocity, rear length
+    lead = np.zeros((m, 3))  # the current leading object: progress, velocity, rear length (step 0: zeros)
     free = np.array([[pl.path.length, 0.0, ego.length_m / 2] for pl in plans])[path_of]  # nothing ahead
     hl_e, hw_e = ego.length_m / 2, ego.width_m / 2
     rings = sorted({ri for pl in plans for ri in pl.rings})  # red lights meeting some path's corridor
@@ -286,13 +286,11 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
     a, b, g0, hw = params.accel_max_mps2, params.decel_max_mps2, params.min_gap_m, params.headway_s
     rows = np.arange(m)
     for t in range(1, SIM_STEPS + 1):
-        if t % params.leading_agent_update != 0:
-            lead[:, t] = lead[:, t - 1]
-        else:
+        if t % params.leading_agent_update == 0:  # odd steps keep the previous lead
             union = np.unique(np.concatenate([pl.members[t] for pl in plans]))
             nu = union.size
             if nu + len(rings) == 0:
-                lead[:, t] = free
+                lead = free
             else:
                 ego_poses = poses[:, t - 1]
                 ego_c = ego_poses[:, :2] + ego.rear_axle_to_center_m * np.stack(
@@ -323,10 +321,9 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
                 rel = yaws[k] - ego_poses[:, 2]
                 moving = speeds[k] > 0  # agents only; static objects and red lights stand still
                 v_lead = np.where(moving, speeds[k] * np.cos(np.arctan2(np.sin(rel), np.cos(rel))), 0.0)
-                lead[:, t] = np.where(any_ahead[:, None], np.stack([cur + d[rows, k], v_lead, np.zeros(m)], -1),
-                                      free)
+                lead = np.where(any_ahead[:, None], np.stack([cur + d[rows, k], v_lead, np.zeros(m)], -1), free)
         x, v = prog[:, t - 1], vel[:, t - 1]
-        x_lead, v_lead, l_rear = lead[:, t, 0], lead[:, t, 1], lead[:, t, 2]
+        x_lead, v_lead, l_rear = lead[:, 0], lead[:, 1], lead[:, 2]
         s_star = g0 + v * hw + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
         s_alpha = np.maximum(x_lead - x - l_rear, g0)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
