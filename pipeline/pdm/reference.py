@@ -286,7 +286,7 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
     a, b, g0, hw = params.accel_max_mps2, params.decel_max_mps2, params.min_gap_m, params.headway_s
     rows = np.arange(m)
     for t in range(1, SIM_STEPS + 1):
-        if t % params.leading_agent_update == 0:  # odd steps keep the previous lead
+        if t % params.leading_agent_update == 0:  # the steps between updates keep the previous lead
             union = np.unique(np.concatenate([pl.members[t] for pl in plans]))
             nu = union.size
             if nu + len(rings) == 0:
