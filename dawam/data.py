@@ -15,7 +15,7 @@ from typing import Any
 import numpy as np
 import torch
 
-from dawam.features import decode_frame, observation_features
+from dawam.features import CameraCrop, decode_frame, observation_features
 from dawam_core.io import ArtifactError
 from pipeline.formats.shard import SceneDataset
 from pipeline.pdm.labels import LabelCol
@@ -67,7 +67,7 @@ class PlanningDataset(torch.utils.data.Dataset):
 
     def __init__(self, paths: DataPaths, split: str | None, vocab: np.ndarray, *, image_hw: tuple[int, int],
                  factors: tuple[str, ...], max_negatives: int = 16, label_mode: str = "v1", cache: bool = False,
-                 camera_crop: str = "auto"):
+                 camera_crop: CameraCrop = "auto"):
         self.paths = paths
         self.scenes = SceneDataset(paths.shards, split)
         if len(self.scenes) == 0:
@@ -120,10 +120,10 @@ class PlanningDataset(torch.utils.data.Dataset):
 
     def _load(self, i: int) -> dict[str, torch.Tensor]:
         obs, expert, future_jpeg = self.scenes.targets(i)
-        out = observation_features(obs, self.image_hw, self.camera_crop)  # type: ignore[arg-type]
+        out = observation_features(obs, self.image_hw, self.camera_crop)
         out["index"] = torch.tensor(i)
         out["future_frame"] = torch.from_numpy(decode_frame(future_jpeg, self.image_hw, obs.scene_id,
-                                                                self.camera_crop))  # type: ignore[arg-type]
+                                                                self.camera_crop))
         out["expert"] = torch.from_numpy(np.asarray(expert, np.float32))
         out["vocab_labels"] = torch.from_numpy(self.vocab_labels(i, obs.scene_id).astype(np.float32))
         h = self.max_negatives

@@ -15,7 +15,7 @@ import numpy as np
 import torch
 
 from dawam.batch import ModelInput
-from dawam.features import observation_features
+from dawam.features import CameraCrop, observation_features
 from pipeline.formats.shard import SceneDataset
 from pipeline.pdm.labels import REPORT_COLUMNS, LabelCol
 from pipeline.types import FUTURE_DT_S, FUTURE_POSES, EgoStatusCol, Observation
@@ -36,9 +36,9 @@ def constant_velocity_trajectory(obs: Observation) -> np.ndarray:
     return np.stack([v * t, np.zeros_like(t), np.zeros_like(t)], -1)
 
 
-def batch_inputs(observations: list[Observation], image_hw: tuple[int, int], camera_crop: str = "auto"
+def batch_inputs(observations: list[Observation], image_hw: tuple[int, int], camera_crop: CameraCrop = "auto"
                  ) -> ModelInput:
-    feats = [observation_features(o, image_hw, camera_crop) for o in observations]  # type: ignore[arg-type]
+    feats = [observation_features(o, image_hw, camera_crop) for o in observations]
     return ModelInput(frames=torch.stack([f["frames"] for f in feats]),
                       ego_status=torch.stack([f["ego_status"] for f in feats]),
                       command=torch.stack([f["command"] for f in feats]))
@@ -88,7 +88,7 @@ def selection_rules(prior_weights) -> dict[str, float]:
 def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | None, vocab: np.ndarray, *,
              image_hw: tuple[int, int], num_candidates: int | None = None, batch_size: int = 16,
              device: str = "cpu", max_scenes: int | None = None, label_table: Any = None, mode: str = "v1",
-             baselines: bool = True, camera_crop: str | None = None,
+             baselines: bool = True, camera_crop: CameraCrop | None = None,
              selection_rules: dict[str, float] | None = None,
              context_cache: dict[tuple[str, str, str], Any] | None = None) -> EvalResult:
     """Plan and score every scene of ``split`` (or the first ``max_scenes``). ``camera_crop`` defaults to the
