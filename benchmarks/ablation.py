@@ -107,13 +107,22 @@ def paired_bootstrap(diff: np.ndarray, n_boot: int = 10000, seed: int = 0, level
     return float(diff.mean()), float(lo), float(hi)
 
 
+def _variants(results: dict[tuple[str, int], dict[str, Any]]) -> list[str]:
+    """The variants with results, in :data:`VARIANTS` order."""
+    return [v for v in VARIANTS if any(k[0] == v for k in results)]
+
+
+def _sources(results: dict[tuple[str, int], dict[str, Any]]) -> list[str]:
+    """The evaluation sources of the results, test first."""
+    return sorted({s for r in results.values() for s in r["sources"]}, key=lambda s: (s != "test", s))
+
+
 def summarise(results: dict[tuple[str, int], dict[str, Any]], n_boot: int = 10000) -> list[dict[str, Any]]:
     """One row per (source, rule, variant): seeds, mean ± sd of every column over seeds, and the paired difference
     of PDMS against the reference variant with its bootstrap interval."""
     rows: list[dict[str, Any]] = []
-    variants = [v for v in VARIANTS if any(k[0] == v for k in results)]
-    sources = sorted({s for r in results.values() for s in r["sources"]}, key=lambda s: (s != "test", s))
-    for source in sources:
+    variants = _variants(results)
+    for source in _sources(results):
         rules = sorted({rule for r in results.values() for rule in r["sources"].get(source, {})})
         for rule in rules:
             ref = {seed: r["sources"][source][rule] for (v, seed), r in results.items()
@@ -145,9 +154,8 @@ def rule_differences(results: dict[tuple[str, int], dict[str, Any]], rule_a: str
     """Per (source, variant): PDMS of selection rule ``rule_a`` minus ``rule_b`` on the same models (paired by seed
     and scene, averaged over seeds), with its bootstrap interval over scenes."""
     rows = []
-    sources = sorted({s for r in results.values() for s in r["sources"]}, key=lambda s: (s != "test", s))
-    for source in sources:
-        for v in [v for v in VARIANTS if any(k[0] == v for k in results)]:
+    for source in _sources(results):
+        for v in _variants(results):
             pairs = [(r["sources"][source][rule_a], r["sources"][source][rule_b]) for (vv, _), r in
                      sorted(results.items()) if vv == v and source in r["sources"]
                      and rule_a in r["sources"][source] and rule_b in r["sources"][source]]
