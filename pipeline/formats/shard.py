@@ -234,11 +234,16 @@ _SOF_MARKERS: Final[frozenset[int]] = frozenset({0xC0, 0xC1, 0xC2, 0xC3, 0xC5, 0
                                                  0xCE, 0xCF})
 
 
+def _world_arrays(world: PlainScene) -> dict[str, np.ndarray]:
+    """The world's arrays as a shard stores them: float32 in the scene frame keeps ~1e-5 m resolution within the
+    100 m map radius."""
+    return {k: v.astype(np.float32) if k in _FLOAT32_WORLD else v for k, v in world.to_arrays().items()}
+
+
 def stored_world(world: PlainScene) -> PlainScene:
     """The world exactly as a shard reader will return it (the float32 fields rounded as :func:`encode_scene` stores
     them): what per-scene work done before writing (``convert``'s PDM-Closed reference) must see."""
-    arrays = {k: v.astype(np.float32) if k in _FLOAT32_WORLD else v for k, v in world.to_arrays().items()}
-    return PlainScene.from_arrays(arrays, source="<scene>")
+    return PlainScene.from_arrays(_world_arrays(world), source="<scene>")
 
 
 def encode_scene(scene: Scene) -> list[bytes]:
@@ -254,9 +259,7 @@ def encode_scene(scene: Scene) -> list[bytes]:
         "lane_center_offsets": scene.lane_center_offsets,
         "lane_center_id": scene.lane_center_id,
     }
-    for k, v in scene.world.to_arrays().items():
-        # float32 in the scene frame keeps ~1e-5 m resolution within the 100 m map radius
-        arrays[f"world.{k}"] = v.astype(np.float32) if k in _FLOAT32_WORLD else v
+    arrays.update({f"world.{k}": v for k, v in _world_arrays(scene.world).items()})
     buf = npz_bytes(arrays, compresslevel=1)  # fast deflate: padded agent slots are mostly zeros
     meta = {
         "format_version": SHARD_FORMAT_VERSION,
