@@ -104,6 +104,7 @@ def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | 
         camera_crop = getattr(getattr(model, "cfg", None), "camera_crop", "auto")
     cache = context_cache if context_cache is not None else CONTEXT_CACHE
     ds = SceneDataset(shard_dir, split)
+    shard_key = str(Path(shard_dir).resolve())  # contexts are cached per (shard directory, scene, mode)
     n = len(ds) if max_scenes is None else min(len(ds), max_scenes)
     if n == 0:
         raise ValueError(f"{shard_dir}: no scenes in split {split!r}")
@@ -129,7 +130,7 @@ def evaluate(model: torch.nn.Module | None, shard_dir: str | Path, split: str | 
             plan_count += len(idx)
             plans = [(out if w is None else out.reselect(w)).trajectory.float().cpu().numpy() for w in rules.values()]
         for b, scene in enumerate(scenes):
-            key = (str(Path(shard_dir).resolve()), scene.scene_id, mode)
+            key = (shard_key, scene.scene_id, mode)
             ctx = cache.get(key) if cache is not None else None
             if ctx is None:
                 ctx = build_context(scene.world, ego=scene.ego_spec, mode=mode)
