@@ -1,5 +1,5 @@
 """DA-WAM training objective (paper §3.5): L = λ_pred L_pred + λ_factor L_factor + λ_score L_score + λ_rank L_rank
-(+ λ_proposal L_proposal for the proposal module).
+(+ λ_proposal L_proposal for the proposal module, + λ_imitation L_imitation for the scorer's optional imitation head).
 
 * Expert matching: i_exp = argmin_i d(τ_i, τ_exp) over valid *generated* candidates (hard negatives never match);
   d = ADE (paper) or mean L1 over (x, y, yaw) (authors' code).
@@ -9,6 +9,9 @@
   continuous ones (EP); NC's 0.5 (static-object collision) is a soft BCE target 0.5 by default ("soft") or mapped to
   0 as the NAVSIM planners do ("zero").
 * L_score: utility regression to PDMS (soft-target BCE on the logit by default, or MSE on the sigmoid).
+* L_imitation (only when the scorer has an imitation head, ``model.scorer_imitation``): BCE of the imitation logit
+  against exp(-ADE(τ_i, τ_exp) / T) over the same candidates as L_factor (hard negatives included: they are close to
+  the expert by construction, and their low utility then has to come from the factors).
 * L_rank: pairwise logistic loss softplus(-(ŝ_i - ŝ_j)) over ordered pairs with s_i - s_j > rank_min_gap, pairs with
   a hard negative weighted ``hard_negative_pair_weight``; or the authors' safe-vs-unsafe top-k hinge.
 
@@ -57,19 +60,23 @@ class LossConfig:
         "label smoothing of the factor and utility targets: t -> (1 - e) t + e / 2 (after the nc_half mapping; "
         "ranking pairs and the unsafe mask use the raw labels); 0 = off", default=0.0)
     proposal_temperature_m: float = field_help("proposal imitation target softmax(-ADE / T), metres", default=0.5)
+    imitation_temperature_m: float = field_help(
+        "scorer imitation head target exp(-ADE / T), metres (model.scorer_imitation)", default=1.0)
     lambda_pred: float = field_help("λ_pred (paper unspecified; authors' code 0.1)", default=0.1)
     lambda_factor: float = field_help("λ_factor", default=1.0)
     lambda_score: float = field_help("λ_score", default=1.0)
     lambda_rank: float = field_help("λ_rank", default=1.0)
     lambda_proposal: float = field_help("λ_proposal (proposal module imitation)", default=1.0)
+    lambda_imitation: float = field_help("λ_imitation (the scorer's imitation head, when the model has one)",
+                                         default=1.0)
 
     def __post_init__(self) -> None:
         for name in ("lambda_pred", "lambda_factor", "lambda_score", "lambda_rank", "lambda_proposal",
-                     "hard_negative_pair_weight", "unsafe_score_weight"):
+                     "lambda_imitation", "hard_negative_pair_weight", "unsafe_score_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
-        if self.proposal_temperature_m <= 0:
-            raise ValueError("proposal_temperature_m must be > 0")
+        if self.proposal_temperature_m <= 0 or self.imitation_temperature_m <= 0:
+            raise ValueError("proposal_temperature_m and imitation_temperature_m must be > 0")
         if self.hinge_top_k < 2:
             raise ValueError("hinge_top_k must be >= 2")
         if not 0.0 <= self.target_smoothing < 1.0:
@@ -191,6 +198,16 @@ def topk_hinge_rank_loss(scores: torch.Tensor, unsafe: torch.Tensor, mask: torch
     return per.sum() / both.sum().clamp(min=1)
 
 
+def imitation_loss(logits: torch.Tensor, candidates: torch.Tensor, expert: torch.Tensor, mask: torch.Tensor,
+                   temperature_m: float = 1.0) -> torch.Tensor:
+    """logits (B, N), candidates (B, N, T, 3), expert (B, T, 3), mask (B, N) -> mean over masked candidates of
+    BCE(logit, exp(-ADE / temperature_m)) (0 if none)."""
+    target = torch.exp(-trajectory_distance(candidates.float(), expert.float(), "ade") / temperature_m)
+    per = F.binary_cross_entropy_with_logits(logits.float(), target, reduction="none")
+    m = mask.to(per.dtype)
+    return (per * m).sum() / m.sum().clamp(min=1.0)
+
+
 def proposal_loss(logits: torch.Tensor, vocabulary: torch.Tensor, expert: torch.Tensor, temperature_m: float = 0.5
                   ) -> torch.Tensor:
     """Hydra-style imitation: cross-entropy between logits (B, V) and softmax(-ADE(vocab, expert) / T)."""
@@ -215,6 +232,7 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
                    continuous_factors: tuple[str, ...] = ("EP",), expert_index: torch.Tensor | None = None,
                    vocabulary: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """All loss terms from a ``ModelOutput``; returns {"total", "pred", "factor", "score", "rank", "proposal",
+    ("imitation" when the model has the scorer's imitation head),
     "factor_<name>"..., "matched_frac"} (diagnostics are detached)."""
     targets.validate(len(factors))
     scores, factor_logits = out.scores, out.factor_logits  # type: ignore[attr-defined]
@@ -265,6 +283,11 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
     terms["total"] = (cfg.lambda_pred * terms["pred"] + cfg.lambda_factor * terms["factor"]
                       + cfg.lambda_score * terms["score"] + cfg.lambda_rank * terms["rank"]
                       + cfg.lambda_proposal * terms["proposal"])
+    imi_logits = getattr(out, "imitation_logits", None)
+    if imi_logits is not None:  # only models with the head report the term
+        terms["imitation"] = imitation_loss(imi_logits, targets.candidates, targets.expert, mask,
+                                            cfg.imitation_temperature_m)
+        terms["total"] = terms["total"] + cfg.lambda_imitation * terms["imitation"]
     for i, name in enumerate(factors):
         terms[f"factor_{name}"] = per_factor[i].detach()
     terms["matched_frac"] = (expert_index >= 0).float().mean().detach()

@@ -44,7 +44,9 @@ def training_curves(metrics_path: Path, out_png: Path) -> bool:
         return False
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     steps = [r["step"] for r in train]
-    for key in ("total", "pred", "factor", "score", "rank", "proposal"):
+    from dawam.trainer import LOSS_TERMS
+
+    for key in ("total",) + LOSS_TERMS:
         if key in train[0]:
             axes[0].plot(steps, [r[key] for r in train], label=key, lw=1.2)
     axes[0].set_xlabel("step")

@@ -62,7 +62,7 @@ from pipeline.formats.shard import list_shards
 __all__ = ["NonFiniteLossError", "TrainForward", "Trainer", "forward_losses", "resolve_device", "train"]
 
 # Loss terms in the order they are checked and reported (the components before the total they add up to).
-LOSS_TERMS: tuple[str, ...] = ("pred", "factor", "score", "rank", "proposal")
+LOSS_TERMS: tuple[str, ...] = ("pred", "factor", "score", "rank", "proposal", "imitation")
 
 
 class NonFiniteLossError(RuntimeError):

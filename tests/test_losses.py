@@ -14,6 +14,7 @@ from dawam.losses import (
     LossConfig,
     compute_losses,
     factor_loss,
+    imitation_loss,
     match_expert,
     pairwise_rank_loss,
     prediction_loss,
@@ -33,6 +34,7 @@ class FakeOut:
     pred_target: torch.Tensor | None = None
     target_future: torch.Tensor | None = None
     proposal_logits: torch.Tensor | None = None
+    imitation_logits: torch.Tensor | None = None
 
 
 def straight(speed_mps: float, lateral_m: float = 0.0) -> torch.Tensor:
@@ -199,6 +201,29 @@ def test_compute_losses_total_and_hard_negative_switch():
     assert float(nof["factor"]) == 0.0
     with pytest.raises(ValueError, match="factor_weights"):
         compute_losses(out, tt, LossConfig(factor_weights=(1.0, 2.0)), DEFAULT_FACTORS)
+
+
+def test_imitation_loss_targets_closeness_to_the_expert_and_joins_the_total():
+    tt = make_targets()  # candidate i is the expert shifted laterally by i metres; the last one a hard negative
+    logits = torch.tensor([[2.0, 0.0, -1.0, 0.5]])
+    target = torch.exp(-torch.arange(4.0) / 2.0)[None]  # ADE = i m, T = 2 m; the expert itself -> 1
+    want = F.binary_cross_entropy_with_logits(logits, target)
+    assert torch.allclose(imitation_loss(logits, tt.candidates, tt.expert, tt.candidate_valid, 2.0), want)
+    mask = torch.tensor([[True, True, False, False]])
+    want2 = F.binary_cross_entropy_with_logits(logits[:, :2], target[:, :2])
+    assert torch.allclose(imitation_loss(logits, tt.candidates, tt.expert, mask, 2.0), want2)
+
+    out = FakeOut(torch.zeros(1, 4), torch.zeros(1, 4, 5))
+    assert "imitation" not in compute_losses(out, tt, LossConfig(), DEFAULT_FACTORS)  # no head, no term
+    with_head = dataclasses.replace(out, imitation_logits=logits)
+    cfg = LossConfig(imitation_temperature_m=2.0, lambda_imitation=3.0)
+    terms = compute_losses(with_head, tt, cfg, DEFAULT_FACTORS)
+    base = compute_losses(out, tt, cfg, DEFAULT_FACTORS)
+    assert torch.allclose(terms["imitation"], want)  # hard negatives are supervised too
+    assert torch.allclose(terms["total"], base["total"] + 3.0 * want)
+    # hard negatives off: they leave this term like every other
+    off = compute_losses(with_head, tt, dataclasses.replace(cfg, hard_negatives=False), DEFAULT_FACTORS)
+    assert torch.allclose(off["imitation"], F.binary_cross_entropy_with_logits(logits[:, :3], target[:, :3]))
 
 
 def test_unsafe_mask_and_topk_hinge_config():

@@ -416,6 +416,40 @@ def test_future_variants_forward_backward(future, tokens):
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
 
 
+@pytest.mark.parametrize("scorer_ego", ["token", "add"])
+def test_scorer_ego_adds_the_ego_token_to_every_action_query_only_when_asked(scorer_ego):
+    cfg = tiny_model_config(scorer_ego=scorer_ego)
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab).eval()
+    with torch.no_grad():
+        enc = model.encode(inp)
+        out = model.score(enc, tt.candidates, with_target=False)
+        action, pose_tokens = model.traj_encoder(tt.candidates)
+        fut, _ = model._futures(enc, action, pose_tokens, None, False)
+        _, plain_factors, plain, _ = model.scorer(action, enc.context, fut)
+        _, added_factors, added, _ = model.scorer(action + enc.ego[:, None], enc.context, fut)
+    want, want_factors = (added, added_factors) if scorer_ego == "add" else (plain, plain_factors)
+    assert torch.equal(out.scores, want) and torch.equal(out.factor_logits, want_factors)
+    assert not torch.allclose(plain, added)  # the two modes really differ
+    # the predictor's action queries are left alone in both modes
+    assert torch.equal(out.action_queries, action)
+
+
+def test_scorer_imitation_head_feeds_the_utility_and_is_trained():
+    cfg = tiny_model_config(scorer_imitation=True)
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab)
+    out, losses = training_step(model, inp, tt, LossConfig())
+    assert out.imitation_logits.shape == (2, 6) and float(losses["imitation"].detach()) > 0
+    losses["total"].backward()
+    assert model.scorer.imitation_head.weight.grad.abs().sum() > 0
+    assert model.scorer.utility_head[0].in_features == cfg.d_model + len(cfg.factors) + 1
+    # planning needs no expert and returns the same kind of output
+    plan = model.eval().plan(inp)
+    assert plan.trajectory.shape == (2, 8, 3)
+    assert DAWAM(tiny_model_config(), vocab)(inp, tt.candidates).imitation_logits is None
+
+
 @pytest.mark.parametrize("tokens", ["dense", "compact"])
 def test_pred_loss_gradient_reaches_only_expert_matched_candidate(tokens):
     cfg = tiny_model_config(future_tokens=tokens)

@@ -105,6 +105,13 @@ class ModelConfig:
         "dense predictor queries: learned position tokens + a_i (paper), or additionally the current token "
         "(residual prediction)", default="action")
     scorer_depth: int = field_help("transformer blocks of the scorer S_psi", default=2)
+    scorer_ego: Literal["token", "add"] = field_help(
+        "ego status in the scorer: one context token only, or also added to every action query a_i (as the "
+        "proposal module does)", default="token")
+    scorer_imitation: bool = field_help(
+        "scorer: one more linear head on h_i predicting the candidate's closeness to the expert, "
+        "exp(-ADE / loss.imitation_temperature_m), whose sigmoid joins the utility head's input (training "
+        "supervises it; inference needs no expert)", default=False)
     factors: tuple[str, ...] = field_help("factor heads, in label-column order", default=DEFAULT_FACTORS)
     continuous_factors: tuple[str, ...] = field_help("factors trained with MSE (others BCE)",
                                                      default=DEFAULT_CONTINUOUS_FACTORS)

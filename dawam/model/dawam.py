@@ -82,6 +82,7 @@ class ModelOutput:
             future), or None when not requested / not applicable.
         target_future: (B, M, Dt) layer-normed target Z_{t+0.5 s} (training only), or None.
         proposal_logits: (B, V) vocabulary logits (when the model has a vocabulary).
+        imitation_logits: (B, N) the scorer's imitation logits (``scorer_imitation``), else None.
     """
 
     scores: torch.Tensor
@@ -92,6 +93,7 @@ class ModelOutput:
     pred_target: torch.Tensor | None = None
     target_future: torch.Tensor | None = None
     proposal_logits: torch.Tensor | None = None
+    imitation_logits: torch.Tensor | None = None
 
     @property
     def factor_probs(self) -> torch.Tensor:
@@ -201,7 +203,8 @@ class DAWAM(nn.Module):
         elif cfg.future == "current_latent" and cfg.future_tokens == "compact":
             self.current_queries = nn.Parameter(torch.randn(cfg.num_poses, d) * 0.02)
             self.current_pool = CrossBlock(d, heads, ratio)
-        self.scorer = TrajectoryScorer(d, heads, ratio, cfg.scorer_depth, cfg.num_future_tokens, len(cfg.factors))
+        self.scorer = TrajectoryScorer(d, heads, ratio, cfg.scorer_depth, cfg.num_future_tokens, len(cfg.factors),
+                                       imitation=cfg.scorer_imitation)
         vocab = _as_vocab(vocabulary)
         self.proposal = (ProposalHead(vocab, d, heads, ratio, cfg.proposal_depth, cfg.traj_x_scale_m,
                                       cfg.traj_y_scale_m) if vocab is not None else None)
@@ -311,12 +314,13 @@ class DAWAM(nn.Module):
         # Poses stay in the parameter dtype (fp32 under autocast): bf16 would round 40 m to ~0.25 m.
         action, pose_tokens = self.traj_encoder(candidates.to(self.scene_pos.dtype))
         fut, pred_target = self._futures(enc, action, pose_tokens, expert_index, train_target)
-        _, factor_logits, scores = self.scorer(action, enc.context, fut)
+        query = action + enc.ego[:, None] if self.cfg.scorer_ego == "add" else action
+        _, factor_logits, scores, imitation = self.scorer(query, enc.context, fut)
         target = self.target_features(future_frame, enc.frames) if train_target else None
         return ModelOutput(scores=scores, factor_logits=factor_logits, action_queries=action,
                            scene_latent=enc.scene,
                            pred_future=None if fut is None else fut.expand(-1, candidates.shape[1], -1, -1),
-                           pred_target=pred_target, target_future=target)
+                           pred_target=pred_target, target_future=target, imitation_logits=imitation)
 
     def forward(self, inp: ModelInput, candidates: torch.Tensor, candidate_valid: torch.Tensor | None = None, *,
                 future_frame: torch.Tensor | None = None, expert_index: torch.Tensor | None = None,

@@ -8,6 +8,8 @@ scene and shared by the N candidates, which keeps N = 32 dense futures affordabl
 
 Heads: one linear layer gives the factor logits q_hat_i (one output per factor, i.e. dedicated linear heads); the
 utility head is an MLP on ``[h_i ; sigmoid(q_hat_i)]`` giving the utility logit s_hat_i. Inference = argmax s_hat_i.
+With ``imitation`` one more linear head gives an imitation logit (the candidate's closeness to the expert, trained
+by :func:`dawam.losses.imitation_loss`) whose sigmoid joins the utility head's input.
 """
 
 from __future__ import annotations
@@ -47,19 +49,20 @@ class SceneContext(nn.Module):
 
 class TrajectoryScorer(nn.Module):
     def __init__(self, d: int, heads: int, mlp_ratio: float, depth: int, num_future_tokens: int,
-                 num_factors: int) -> None:
+                 num_factors: int, imitation: bool = False) -> None:
         super().__init__()
         self.type_embed = nn.Parameter(torch.randn(3, d) * 0.02)  # action, context, future
         self.future_pos = nn.Parameter(torch.randn(num_future_tokens, d) * 0.02)
         self.blocks = nn.ModuleList(SelfBlock(d, heads, mlp_ratio) for _ in range(depth))
         self.norm = nn.LayerNorm(d)
         self.factor_head = nn.Linear(d, num_factors)
-        self.utility_head = mlp([d + num_factors, d, 1])
+        self.imitation_head = nn.Linear(d, 1) if imitation else None
+        self.utility_head = mlp([d + num_factors + int(imitation), d, 1])
 
     def forward(self, action: torch.Tensor, context: torch.Tensor, future: torch.Tensor | None
-                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
         """action (B, N, d), context (B, C, d), future (B, N, Mf, d) or None ->
-        h (B, N, d), factor logits (B, N, F), utility logits (B, N)."""
+        h (B, N, d), factor logits (B, N, F), utility logits (B, N), imitation logits (B, N) or None."""
         b, n, d = action.shape
         parts = [(action + self.type_embed[0])[:, :, None],
                  (context + self.type_embed[1])[:, None].expand(b, n, -1, -1)]
@@ -70,5 +73,10 @@ class TrajectoryScorer(nn.Module):
             x = blk(x)
         h = self.norm(x[:, :, 0])
         factor_logits = self.factor_head(h)
-        utility = self.utility_head(torch.cat([h, torch.sigmoid(factor_logits)], dim=-1)).squeeze(-1)
-        return h, factor_logits, utility
+        feats = [h, torch.sigmoid(factor_logits)]
+        imitation = None
+        if self.imitation_head is not None:
+            imitation = self.imitation_head(h).squeeze(-1)
+            feats.append(torch.sigmoid(imitation)[..., None])
+        utility = self.utility_head(torch.cat(feats, dim=-1)).squeeze(-1)
+        return h, factor_logits, utility, imitation
