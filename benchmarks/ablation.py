@@ -16,11 +16,12 @@ evaluated on them: a held-out source no run trains on, reported separately.
 | shared_global | model.future = shared_global | Table 3 |
 | current_latent | model.future = current_latent | Table 3 |
 | action_conditioned_no_hn | hard_negatives = off | Table 3 |
-| action_conditioned (DA-WAM) | (the recipe: action-conditioned futures, mined hard negatives, N = 32) | Table 3 |
+| action_conditioned (DA-WAM) | (the recipe: action-conditioned futures, hard negatives, N = 32, +ego +imi) | Table 3 |
 | candidates_1, candidates_8 | model.num_candidates = 1, 8 (DA-WAM has 32) | Table 5 |
 | regularised | DA-WAM + 16 random vocabulary candidates, target smoothing 0.05, jitter 0.2, ego noise 1 | (ours) |
 | rand_cand16, rand_cand32, smooth05, jitter02, egonoise1, unsafe_w4 | DA-WAM + one regulariser alone | (ours) |
 | smooth05_egonoise1 | DA-WAM + target smoothing 0.05 + ego noise 1 | (ours) |
+| scorer_plain, ego_add, imitation | the scorer without (the paper's inputs) / with only one of +ego, +imi | (ours) |
 
 Output (``OUT``, default ``DEMO_DIR/ablation``): ``runs/VARIANT/seed_S/`` (the run, and ``result.json`` with the
 per-scene PDMS of every rule and source: a (variant, seed) with a ``result.json`` is done, an interrupted training
@@ -28,7 +29,8 @@ resumes from its last checkpoint), and ``ablation.md``, ``ablation.csv``, ``abla
 variant the mean ± sd over seeds of PDMS and its factors, and for each variant against DA-WAM the mean paired
 difference with a 95 % bootstrap interval over test scenes (per scene, the variant's PDMS minus DA-WAM's of the same
 seed, averaged over the seeds both have; scenes resampled with replacement). ``--report-only`` rewrites the tables
-from the results there.
+from the results there. "+ego": the ego token added to the scorer's action queries (``model.scorer_ego = add``);
+"+imi": the scorer's imitation head (``model.scorer_imitation``); the tiny recipe has both (docs/training.md).
 """
 
 from __future__ import annotations
@@ -76,6 +78,11 @@ REGULARISED: dict[str, dict[str, Any]] = {
     "unsafe_w4": {"loss.unsafe_score_weight": 4.0},
     # the pair of the two knobs that each raised argmax ŝ on validation without lowering the prior-weighted rule
     "smooth05_egonoise1": {"loss.target_smoothing": 0.05, "augment.ego_noise": 1.0},
+    # the tiny recipe's scorer has the ego token on its action queries and an imitation head (docs/training.md):
+    # without both (the scorer as the paper describes it), and each alone
+    "scorer_plain": {"model.scorer_ego": "token", "model.scorer_imitation": False},
+    "ego_add": {"model.scorer_ego": "add", "model.scorer_imitation": False},
+    "imitation": {"model.scorer_ego": "token", "model.scorer_imitation": True},
 }
 VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SWEEP
 LABELS = {
@@ -88,6 +95,8 @@ LABELS = {
     "jitter02": "DA-WAM + frame jitter 0.2", "egonoise1": "DA-WAM + ego noise 1",
     "rand_cand32": "DA-WAM + 32 random vocabulary candidates", "unsafe_w4": "DA-WAM + unsafe L_score weight 4",
     "smooth05_egonoise1": "DA-WAM + target smoothing 0.05 + ego noise 1",
+    "scorer_plain": "DA-WAM, plain scorer (no ego token on its queries, no imitation head)",
+    "ego_add": "DA-WAM, scorer with the ego token only", "imitation": "DA-WAM, scorer with the imitation head only",
 }
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
