@@ -10,6 +10,7 @@ import shutil
 import pytest
 
 from dawam.cli import build_parser as dawam_parser
+from dawam.cli import main as dawam_main
 from pipeline.cli import build_parser as pipe_parser
 from pipeline.cli import main as pipe_main
 
@@ -44,6 +45,13 @@ def test_unknown_config_key_is_rejected(tmp_path, capsys):
     assert rc == 2
     err = capsys.readouterr().err
     assert "stride_seconds" in err and "valid keys" in err
+
+
+def test_invalid_config_value_names_its_table_in_one_line(tmp_path, capsys):
+    rc = dawam_main(["train", "--set", "loss.imitation_temperature_m=0", "--out", str(tmp_path / "run")])
+    assert rc == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "error: loss: " in err[0] and "imitation_temperature_m must be > 0" in err[0]
 
 
 @pytest.fixture(scope="module")
