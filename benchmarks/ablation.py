@@ -78,13 +78,15 @@ REGULARISED: dict[str, dict[str, Any]] = {
     "unsafe_w4": {"loss.unsafe_score_weight": 4.0},
     # the pair of the two knobs that each raised argmax ŝ on validation without lowering the prior-weighted rule
     "smooth05_egonoise1": {"loss.target_smoothing": 0.05, "augment.ego_noise": 1.0},
-    # the tiny recipe's scorer has the ego token on its action queries and an imitation head (docs/training.md):
-    # without both (the scorer as the paper describes it), and each alone
+}
+# The tiny recipe's scorer has the ego token on its action queries and an imitation head (docs/training.md): without
+# both (the scorer as the paper describes it), and each alone.
+SCORER: dict[str, dict[str, Any]] = {
     "scorer_plain": {"model.scorer_ego": "token", "model.scorer_imitation": False},
     "ego_add": {"model.scorer_ego": "add", "model.scorer_imitation": False},
     "imitation": {"model.scorer_ego": "token", "model.scorer_imitation": True},
 }
-VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SWEEP
+VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SCORER | SWEEP
 LABELS = {
     "no_future": "no future", "shared_global": "shared global future", "current_latent": "current latent",
     "action_conditioned_no_hn": "action-conditioned, no hard negatives",

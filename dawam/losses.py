@@ -280,14 +280,15 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
     else:
         terms["proposal"] = zero
 
-    terms["total"] = (cfg.lambda_pred * terms["pred"] + cfg.lambda_factor * terms["factor"]
-                      + cfg.lambda_score * terms["score"] + cfg.lambda_rank * terms["rank"]
-                      + cfg.lambda_proposal * terms["proposal"])
     imi_logits = getattr(out, "imitation_logits", None)
     if imi_logits is not None:  # only models with the head report the term
         terms["imitation"] = imitation_loss(imi_logits, targets.candidates, targets.expert, mask,
                                             cfg.imitation_temperature_m)
-        terms["total"] = terms["total"] + cfg.lambda_imitation * terms["imitation"]
+
+    terms["total"] = (cfg.lambda_pred * terms["pred"] + cfg.lambda_factor * terms["factor"]
+                      + cfg.lambda_score * terms["score"] + cfg.lambda_rank * terms["rank"]
+                      + cfg.lambda_proposal * terms["proposal"]
+                      + cfg.lambda_imitation * terms.get("imitation", zero))
     for i, name in enumerate(factors):
         terms[f"factor_{name}"] = per_factor[i].detach()
     terms["matched_frac"] = (expert_index >= 0).float().mean().detach()
