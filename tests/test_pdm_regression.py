@@ -90,18 +90,17 @@ def test_labels_bit_identical(path: Path, reference_first: bool) -> None:
 @pytest.mark.skipif(not CASES, reason=f"no frozen cases in {FIXTURES}")
 @pytest.mark.parametrize("path", CASES[::3], ids=[p.stem for p in CASES[::3]])
 def test_small_blocks_bit_identical(path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """Every blocking of the work (score chunks, simulation and evaluation blocks, profile-fit passes, collision
-    chunks) at its smallest setting still gives the frozen values."""
+    """Every blocking of the work (score chunks, simulation and evaluation blocks, profile-fit passes) at its
+    smallest setting still gives the frozen values."""
     import importlib
 
-    collision, evaluate, score_mod, simulate = (importlib.import_module(f"pipeline.pdm.{m}")  # (pipeline.pdm.score is
-                                                for m in ("collision", "evaluate", "score", "simulate"))  # a function)
+    evaluate, score_mod, simulate = (importlib.import_module(f"pipeline.pdm.{m}")  # (pipeline.pdm.score is
+                                     for m in ("evaluate", "score", "simulate"))  # a function)
 
     monkeypatch.setattr(score_mod, "SCORE_CHUNK", 64)
     monkeypatch.setattr(evaluate, "EVAL_BLOCK", 64)
     monkeypatch.setattr(simulate, "SIM_BLOCK", 64)
     monkeypatch.setattr(simulate, "SETUP_BLOCK", 64)
-    monkeypatch.setattr(collision, "CHUNK", 256)
     case = _load(path)
     got = compute(case)
     bad = [k for k, w in case.items() if k.startswith(OUT) and not (

@@ -6,9 +6,10 @@ import numpy as np
 import pytest
 
 from pipeline.geometry import points_in_polygon
-from pipeline.pdm import LabelCol, build_context, score
+from pipeline.pdm import LabelCol, build_context, collision, score
 from pipeline.pdm.collision import FclNarrowphase, boxes_intersect
-from pipeline.pdm.geometry import PolygonGrid, PolygonSet, box_corners
+from pipeline.pdm.geometry import _COLUMN_SLACK_M, PolygonGrid, PolygonSet, box_corners
+from pipeline.pdm.kernels import partial_keys, precheck_pairs
 from pipeline.types import EgoSpec, PlainScene
 
 # Exactly representable ego dimensions, for boundary-exact cases.
@@ -207,8 +208,11 @@ def test_grid_edge_cells_equal_a_brute_force_box_test():
     step[swap] = step[swap][:, ::-1]
     b = a + step
     grid = PolygonGrid(PolygonSet.from_rings([rect(-30, -30, 30, 30)]), cell_m=0.5)
-    e, cell = grid._touched_cells(a, b)
-    got = set(zip(e.tolist(), cell.tolist()))
+    # each segment its own one-edge "polygon": keys = cell * n + segment
+    keys = partial_keys(a[:, 0].copy(), a[:, 1].copy(), b[:, 0].copy(), b[:, 1].copy(), np.arange(n + 1),
+                        grid.x0, grid.y0, grid.cell_m, grid.nx, grid.ny, _COLUMN_SLACK_M)
+    assert np.all(np.diff(keys) > 0)  # sorted, unique
+    got = set(zip((keys % n).tolist(), (keys // n).tolist()))
     h, want = grid.cell_m, set()
     for i in range(n):
         lo = np.floor((np.minimum(a[i], b[i]) - [grid.x0, grid.y0] - 1e-9) / h).astype(int)
@@ -330,6 +334,30 @@ def test_fcl_agrees_with_sat_on_random_pairs():
     staged = boxes_intersect(c1, y1, hl1, hw1, c2, y2, hl2, hw2)
     np.testing.assert_array_equal(staged, want)
     assert 0.2 < want.mean() < 0.8  # both outcomes well represented
+
+
+def test_quick_rejection_never_changes_the_box_verdict():
+    """The trigonometry-free rejection the contact search uses decides only pairs the full test calls MISS: on
+    random and near-touching pairs (gaps of 0 .. 1e-5 m along a box axis) both give the same HIT / MISS / UNDECIDED,
+    and every MISS of the quick test is a true miss."""
+    rng = np.random.default_rng(11)
+    n = 20_000
+    hl1, hw1 = rng.uniform(0.2, 3.0, n), rng.uniform(0.2, 1.5, n)
+    hl2, hw2 = rng.uniform(0.2, 3.0, n), rng.uniform(0.2, 1.5, n)
+    y1 = rng.uniform(-50.0, 50.0, n)
+    y2 = np.where(rng.random(n) < 0.3, y1 + rng.choice([0.0, np.pi / 2, np.pi], n), rng.uniform(-50.0, 50.0, n))
+    c1 = rng.uniform(-20, 20, (n, 2))
+    # the second box along the first's heading at touching distance (when aligned) plus a tiny gap, or anywhere
+    gap = rng.choice([0.0, 1e-9, 1e-7, 1.05e-6, 1e-5], n)
+    along = np.stack([np.cos(y1), np.sin(y1)], -1) * (hl1 + hl2 + gap)[:, None]
+    c2 = np.where((rng.random(n) < 0.5)[:, None], c1 + along, c1 + rng.uniform(-8, 8, (n, 2)))
+    args = (c1[:, 0].copy(), c1[:, 1].copy(), y1, np.cos(y1), np.sin(y1), hl1, hw1, c2[:, 0].copy(), c2[:, 1].copy(),
+            y2, np.cos(y2), np.sin(y2), hl2, hw2, collision._MARGIN_M, collision._QUICK_TOL_M, collision._DEEP_M)
+    full, quick = precheck_pairs(*args, False), precheck_pairs(*args, True)
+    np.testing.assert_array_equal(quick, full)
+    assert {1, 2}.issubset(set(full.tolist()))
+    miss = quick == 2
+    assert not _sat_overlap(c1[miss], y1[miss], hl1[miss], hw1[miss], c2[miss], y2[miss], hl2[miss], hw2[miss]).any()
 
 
 def test_bad_inputs_give_clear_errors():

@@ -1,10 +1,10 @@
-"""Ego-vs-agent box collisions: vectorised numpy culling, python-fcl narrowphase, and NAVSIM's NC and TTC loops.
+"""Ego-vs-agent box collisions: compiled culling, python-fcl narrowphase, and NAVSIM's NC and TTC loops.
 
 Box-box ``intersects`` (touching counts, as shapely's predicate in NAVSIM) is decided in three stages:
 
-1. bounding-circle rejection and inscribed-circle acceptance in numpy (both certain, with a 1e-6 m safety margin);
-2. a separating-axis rejection on the four box axes in numpy (certain, same margin), so FCL only sees pairs that
-   overlap or come within the margin of touching;
+1. bounding-circle rejection and inscribed-circle acceptance (both certain, with a 1e-6 m safety margin);
+2. a separating-axis rejection on the four box axes (certain, same margin), so FCL only sees pairs that overlap or
+   come within the margin of touching (1 and 2: :func:`pipeline.pdm.kernels.box_precheck`);
 3. every remaining pair goes to python-fcl: ``fcl.Box(length, width, h)`` with one height for every object, yaw-only
    rotation (quaternion ``[w, x, y, z]``), which reports exactly touching boxes as colliding.
 
@@ -12,9 +12,10 @@ NAVSIM's NC and TTC loops run over time steps (and TTC projection offsets) with 
 semantics reduce to: every (candidate, agent) pair counts at most once, at its *first* contact while the candidate
 is still scored (an at-fault contact with an agent ends NC, any TTC violation ends TTC; every other contact puts the
 pair on the ignore list). So the loops here are event-driven: a windowed broadphase (candidate clusters, then
-candidates, against swept agent boxes) yields the (pair, step) entries whose bounding circles meet; per time window,
-each pair's entries are resolved in step order -- FCL is called only on a pair's earliest undecided entry, so FCL
-sees the same pairs as a step-by-step loop -- and the first contacts are classified exactly as NAVSIM does.
+candidates, against swept agent boxes; :mod:`pipeline.pdm.kernels`) yields the (pair, step) entries whose bounding
+circles meet; per time window, each pair's entries are resolved in step order -- FCL is called only on a pair's
+earliest undecided entry, so FCL sees the same pairs as a step-by-step loop -- and the first contacts are classified
+exactly as NAVSIM does.
 """
 
 from __future__ import annotations
@@ -26,7 +27,11 @@ from typing import Callable
 import fcl
 import numpy as np
 
-from pipeline.pdm.geometry import FL, FR, EgoBoxes, _expand, box_corners, segment_intersects_box
+from pipeline.pdm.geometry import FL, FR, EgoBoxes, box_corners, segment_intersects_box
+from pipeline.pdm.kernels import BOX_HIT as _HIT
+from pipeline.pdm.kernels import BOX_MISS as _MISS
+from pipeline.pdm.kernels import BOX_UNDECIDED as _UNDECIDED
+from pipeline.pdm.kernels import contact_entries, morton_codes, precheck_pairs, window_pairs
 
 FCL_BOX_HEIGHT_M = 2.0  # one height for every box: the 3-D overlap is exactly the 2-D one
 _MARGIN_M = 1e-6
@@ -37,9 +42,7 @@ BEHIND_DEG = 150.0
 TTC_OFFSETS = (0, 3, 6, 9)  # steps: np.arange(0, int(1.0 * 10), 3) in NAVSIM
 WINDOW_STEPS = 8  # broadphase time window
 CLUSTER = 32  # candidates per broadphase cluster
-CHUNK = 16384  # elements per vectorised pass over entries (temporaries of <= 128 kB stay in reused heap memory)
-_HIT, _MISS, _UNDECIDED = 1, 2, 3
-_QUICK_TOL_M = 1e-7  # extra gap of the trigonometry-free rejection (see _precheck)
+_QUICK_TOL_M = 1e-7  # extra gap of the trigonometry-free rejection (pipeline.pdm.kernels.box_precheck)
 _DEEP_M = 1e-5  # overlap on every separating axis above which a pair is a certain contact without FCL
 
 
@@ -84,64 +87,6 @@ class FclNarrowphase:
         return out
 
 
-def _precheck(c1x, c1y, yaw1, cos1, sin1, hl1, hw1, c2x, c2y, yaw2, cos2, sin2, hl2, hw2, quick: bool = False
-              ) -> np.ndarray:
-    """The certain part of :func:`boxes_intersect` for pair arrays: HIT (inscribed circles overlap, or the boxes
-    overlap by more than ``_DEEP_M`` on all four separating axes), MISS (bounding circles apart, or a separating axis
-    with a gap above the margin) or UNDECIDED (near touching: FCL decides).
-
-    ``quick``: first reject, without trigonometry, the pairs that the separating-axis test certainly rejects: the
-    relative angle's |cos| and |sin| are taken from the products of the headings' cos/sin (off by < 1e-9 for
-    headings below 1e6 rad) and the gap must exceed the margin by another 1e-7 m, far above any difference between
-    the two evaluations -- so exactly the same pairs come out MISS, at a fraction of the cost.
-    """
-    if quick and np.size(yaw1) and max(np.abs(yaw1).max(), np.abs(yaw2).max()) < 1e6:
-        d0, d1 = c2x - c1x, c2y - c1y
-        cr = np.abs(cos1 * cos2 + sin1 * sin2)
-        sr = np.abs(sin2 * cos1 - cos2 * sin1)
-        m = _MARGIN_M + _QUICK_TOL_M
-        far = ((np.abs(d0 * cos1 + d1 * sin1) > hl1 + hl2 * cr + hw2 * sr + m)
-               | (np.abs(-d0 * sin1 + d1 * cos1) > hw1 + hl2 * sr + hw2 * cr + m)
-               | (np.abs(d0 * cos2 + d1 * sin2) > hl2 + hl1 * cr + hw1 * sr + m)
-               | (np.abs(-d0 * sin2 + d1 * cos2) > hw2 + hl1 * sr + hw1 * cr + m))
-        near = np.nonzero(~far)[0]
-        status = np.full(d0.shape, _MISS, np.int8)
-        if near.size:
-            b = np.broadcast_to
-            status[near] = _precheck(c1x[near], c1y[near], yaw1[near], cos1[near], sin1[near],
-                                     b(hl1, d0.shape)[near], b(hw1, d0.shape)[near], c2x[near], c2y[near], yaw2[near],
-                                     cos2[near], sin2[near], hl2[near], hw2[near])
-        return status
-    d0, d1 = c2x - c1x, c2y - c1y
-    dist = np.hypot(d0, d1)
-    hit = dist < np.minimum(hl1, hw1) + np.minimum(hl2, hw2) - _MARGIN_M
-    maybe = ~hit & (dist <= np.hypot(hl1, hw1) + np.hypot(hl2, hw2) + _MARGIN_M)
-    status = np.where(hit, _HIT, _MISS).astype(np.int8)
-    idx = np.nonzero(maybe)[0]
-    if idx.size:
-        c, s = cos1[idx], sin1[idx]
-        dd0, dd1 = d0[idx], d1[idx]
-        rel = yaw2[idx] - yaw1[idx]
-        cr, sr = np.abs(np.cos(rel)), np.abs(np.sin(rel))
-        a1, b1 = np.broadcast_to(hl1, d0.shape)[idx], np.broadcast_to(hw1, d0.shape)[idx]
-        a2, b2 = hl2[idx], hw2[idx]
-        along = np.abs(dd0 * c + dd1 * s)
-        across = np.abs(-dd0 * s + dd1 * c)
-        co2, si2 = cos2[idx], sin2[idx]
-        along2 = np.abs(dd0 * co2 + dd1 * si2)
-        across2 = np.abs(-dd0 * si2 + dd1 * co2)
-        r_along, r_across = a1 + a2 * cr + b2 * sr, b1 + a2 * sr + b2 * cr  # projected half extents per axis
-        r_along2, r_across2 = a2 + a1 * cr + b1 * sr, b2 + a1 * sr + b1 * cr
-        sep = ((along > r_along + _MARGIN_M) | (across > r_across + _MARGIN_M)
-               | (along2 > r_along2 + _MARGIN_M) | (across2 > r_across2 + _MARGIN_M))
-        # overlapping on all four axes by more than the margin: the boxes certainly intersect (no separating axis)
-        deep = ((along < r_along - _DEEP_M) & (across < r_across - _DEEP_M)
-                & (along2 < r_along2 - _DEEP_M) & (across2 < r_across2 - _DEEP_M))
-        status[idx[~sep & ~deep]] = _UNDECIDED
-        status[idx[deep]] = _HIT
-    return status
-
-
 def boxes_intersect(c1: np.ndarray, yaw1: np.ndarray, hl1, hw1, c2: np.ndarray, yaw2: np.ndarray, hl2, hw2,
                     narrow: FclNarrowphase | None = None) -> np.ndarray:
     """Whether closed oriented boxes intersect (touching counts), pair arrays of length P; half sizes broadcast."""
@@ -149,8 +94,11 @@ def boxes_intersect(c1: np.ndarray, yaw1: np.ndarray, hl1, hw1, c2: np.ndarray, 
     p = len(yaw1)
     hl1, hw1 = np.broadcast_to(hl1, (p,)), np.broadcast_to(hw1, (p,))
     hl2, hw2 = np.broadcast_to(hl2, (p,)), np.broadcast_to(hw2, (p,))
-    status = _precheck(c1[:, 0], c1[:, 1], yaw1, np.cos(yaw1), np.sin(yaw1), hl1, hw1, c2[:, 0], c2[:, 1], yaw2,
-                       np.cos(yaw2), np.sin(yaw2), hl2, hw2)
+    f = np.ascontiguousarray
+    status = precheck_pairs(f(c1[:, 0], np.float64), f(c1[:, 1], np.float64), f(yaw1, np.float64), np.cos(yaw1),
+                            np.sin(yaw1), f(hl1, np.float64), f(hw1, np.float64), f(c2[:, 0], np.float64),
+                            f(c2[:, 1], np.float64), f(yaw2, np.float64), np.cos(yaw2), np.sin(yaw2),
+                            f(hl2, np.float64), f(hw2, np.float64), _MARGIN_M, _QUICK_TOL_M, _DEEP_M, False)
     out = status == _HIT
     idx = np.nonzero(status == _UNDECIDED)[0]
     if idx.size:
@@ -244,13 +192,8 @@ class AgentTracks:
 def _cluster_order(ego: EgoBoxes) -> np.ndarray:
     """Candidates sorted so that consecutive ones end close together (a Morton order of the final box centre, 4 m
     cells): clusters of consecutive candidates then have tight swept boxes."""
-    x, y = ego.cx[:, -1], ego.cy[:, -1]
-    ix = np.clip(np.floor((x - x.min()) / 4.0), 0, 65535).astype(np.uint64)
-    iy = np.clip(np.floor((y - y.min()) / 4.0), 0, 65535).astype(np.uint64)
-    code = np.zeros(len(x), np.uint64)
-    for b in range(16):
-        code |= ((ix >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
-        code |= ((iy >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
+    x, y = np.ascontiguousarray(ego.cx[:, -1]), np.ascontiguousarray(ego.cy[:, -1])
+    code = morton_codes(x, y, float(x.min()), float(y.min()), 4.0)
     return np.argsort(code, kind="stable")
 
 
@@ -268,21 +211,9 @@ def _window_pairs(lo_x, lo_y, hi_x, hi_y, steps: int, ego_r: float, agents: tupl
     emax_x = np.maximum.reduceat(hi_x[:, :steps], starts, axis=1) + ego_r + _MARGIN_M
     emax_y = np.maximum.reduceat(hi_y[:, :steps], starts, axis=1) + ego_r + _MARGIN_M
     amin_x, amin_y, amax_x, amax_y = agents
-    kk = lo_x.shape[0]
-    gstart = np.arange(0, kk, CLUSTER)
-    gx0 = np.minimum.reduceat(emin_x[order], gstart, axis=0).T[:, :, None]  # (W, G, 1)
-    gy0 = np.minimum.reduceat(emin_y[order], gstart, axis=0).T[:, :, None]
-    gx1 = np.maximum.reduceat(emax_x[order], gstart, axis=0).T[:, :, None]
-    gy1 = np.maximum.reduceat(emax_y[order], gstart, axis=0).T[:, :, None]
-    ov = ((gx0 <= amax_x[:, None]) & (gx1 >= amin_x[:, None]) & (gy0 <= amax_y[:, None])
-          & (gy1 >= amin_y[:, None]))  # (W, G, L)
-    w, g, a = np.nonzero(ov)
-    i, j = _expand(np.minimum(CLUSTER, kk - gstart)[g])
-    w, a = w[i], a[i]
-    k = order[gstart[g[i]] + j]
-    keep = ((emin_x[k, w] <= amax_x[w, a]) & (emax_x[k, w] >= amin_x[w, a]) & (emin_y[k, w] <= amax_y[w, a])
-            & (emax_y[k, w] >= amin_y[w, a]))
-    return w[keep], k[keep], a[keep]
+    return window_pairs(np.ascontiguousarray(emin_x), np.ascontiguousarray(emin_y), np.ascontiguousarray(emax_x),
+                        np.ascontiguousarray(emax_y), amin_x, amin_y, amax_x, amax_y, np.asarray(order, np.int64),
+                        CLUSTER)
 
 
 @dataclass
@@ -301,14 +232,6 @@ class _Entries:
     status: np.ndarray
     group: np.ndarray  # start offsets of the pairs' contiguous entry blocks (+ total at the end)
 
-    FIELDS = ("k", "n", "a", "t", "f", "qx", "qy", "key", "status")
-
-    @staticmethod
-    def concat(parts: list[_Entries]) -> _Entries:
-        base = np.cumsum([0] + [p.k.size for p in parts])
-        grp = np.concatenate([[0]] + [p.group[1:] + b for p, b in zip(parts, base[:-1])]).astype(np.int64)
-        return _Entries(*(np.concatenate([getattr(p, f) for p in parts]) for f in _Entries.FIELDS), grp)
-
 
 class _Scorer:
     """Shared state of one NC or TTC pass: the ego boxes, the agents' flat arrays, FCL and the consumed pairs."""
@@ -326,58 +249,23 @@ class _Scorer:
                 moving: np.ndarray | None, dir_x: np.ndarray | None, dir_y: np.ndarray | None) -> _Entries:
         """Window pairs (candidate ``k``, live agent ``a``) x steps ``t0 .. t1-1`` x ``offsets``: the entries with a
         valid frame whose bounding circles meet and whose boxes are not certainly apart, grouped by pair, in
-        (step, offset) order; in cache-sized pieces (no page-faulting churn of big temporaries)."""
-        step = max(1, CHUNK // max(1, (t1 - t0) * len(offsets)))
-        parts = [self._entries(k[lo:lo + step], a[lo:lo + step], t0, t1, offsets, moving, dir_x, dir_y)
-                 for lo in range(0, max(k.size, 1), step)]
-        return parts[0] if len(parts) == 1 else _Entries.concat(parts)
-
-    def _entries(self, k: np.ndarray, a: np.ndarray, t0: int, t1: int, offsets: tuple[int, ...],
-                 moving: np.ndarray | None, dir_x: np.ndarray | None, dir_y: np.ndarray | None) -> _Entries:
-        n_off = len(offsets)
+        (step, offset) order (:func:`pipeline.pdm.kernels.contact_entries`)."""
         tp = self.tracks.transposed
         eg = self.ego
-        ex, ey = eg.cx[k, t0:t1], eg.cy[k, t0:t1]  # (P, W)
-        ok_e = moving[k, t0:t1] if moving is not None else None
-        masks, qs = [], []
-        for off in offsets:
-            fr = slice(t0 + off, t1 + off)
-            if off and dir_x is not None:
-                dt = off * 0.1
-                qx, qy = ex + dir_x[k, t0:t1] * dt, ey + dir_y[k, t0:t1] * dt
-            else:
-                qx, qy = ex, ey
-            dx, dy = qx - tp["cx"][a, fr], qy - tp["cy"][a, fr]
-            lim = self.ego_r + tp["r"][a, fr] + _MARGIN_M
-            m = tp["valid"][a, fr] & (dx * dx + dy * dy <= lim * lim)
-            if ok_e is not None:
-                m &= ok_e
-            masks.append(m)
-            qs.append((qx, qy))
-        mask = np.stack(masks, -1) if n_off > 1 else masks[0][..., None]  # (P, W, n_off)
-        p, j, oi = np.nonzero(mask)
-        if n_off > 1:
-            qx = np.stack([q[0] for q in qs], -1)[p, j, oi]
-            qy = np.stack([q[1] for q in qs], -1)[p, j, oi]
-        else:
-            qx, qy = qs[0][0][p, j], qs[0][1][p, j]
-        t = t0 + j
-        f = t + np.asarray(offsets)[oi]
+        projected = dir_x is not None and len(offsets) > 1
+        none = np.zeros((1, 1))
+        p, t, oi, qx, qy, status = contact_entries(
+            np.ascontiguousarray(k, np.int64), np.ascontiguousarray(a, np.int64), t0, t1,
+            np.asarray(offsets, np.int64), projected, moving is not None, eg.cx, eg.cy, eg.yaw, eg.cos, eg.sin,
+            dir_x if projected else none, dir_y if projected else none,
+            moving if moving is not None else np.zeros((1, 1), bool), eg.half_length, eg.half_width, self.ego_r,
+            tp["cx"], tp["cy"], tp["r"], tp["valid"], tp["yaw"], tp["cos"], tp["sin"], tp["hl"], tp["hw"],
+            _MARGIN_M, _QUICK_TOL_M, _DEEP_M)
+        change = np.flatnonzero(p[1:] != p[:-1]) + 1
+        grp = np.concatenate([[0], change, [p.size]]).astype(np.int64) if p.size else np.zeros(1, np.int64)
         ap = a[p]
-        kt = k[p] * self.ss + t  # flat (candidate, step) and (agent, frame) indices: 1-D takes
-        af = ap * tp["cx"].shape[1] + f
-        take = np.take
-        status = _precheck(qx, qy, take(eg.yaw, kt), take(eg.cos, kt), take(eg.sin, kt), eg.half_length,
-                           eg.half_width, take(tp["cx"], af), take(tp["cy"], af), take(tp["yaw"], af),
-                           take(tp["cos"], af), take(tp["sin"], af), take(tp["hl"], af), take(tp["hw"], af),
-                           quick=True)
-        keep = np.nonzero(status != _MISS)[0]
-        p = p[keep]
-        cnt = np.bincount(p, minlength=k.size)
-        grp = np.concatenate([[0], np.cumsum(cnt[cnt > 0])]).astype(np.int64)
-        t, oi, ap = t[keep], oi[keep], ap[keep]
-        return _Entries(k[p], self.tracks.live[ap], ap, t, f[keep], qx[keep], qy[keep], t * n_off + oi,
-                        status[keep], grp)
+        return _Entries(k[p], self.tracks.live[ap], ap, t, t + np.asarray(offsets, np.int64)[oi], qx, qy,
+                        t * len(offsets) + oi, status, grp)
 
     def fcl(self, e: _Entries, idx: np.ndarray) -> np.ndarray:
         a, eg = self.a, self.ego

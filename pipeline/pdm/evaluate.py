@@ -12,7 +12,8 @@ import numpy as np
 
 from pipeline.pdm.collision import FclNarrowphase, no_at_fault_collision, time_to_collision
 from pipeline.pdm.context import SceneContext
-from pipeline.pdm.geometry import FL, FR, RL, RR, EgoBoxes, boxes_intersect_polygon
+from pipeline.pdm.geometry import EgoBoxes, boxes_intersect_polygon
+from pipeline.pdm.kernels import box_corner_points
 from pipeline.pdm.metrics import (
     comfort,
     driving_direction,
@@ -35,9 +36,10 @@ class _EgoAreas:
         self.oncoming = np.empty((kk, ss), bool)
         for b0, b1 in blocks:
             blk = boxes.rows(b0, b1)
-            xy = [blk.corner(corner) for corner in (FL, RL, RR, FR)]
-            inside = g.in_any(np.stack([c[0] for c in xy]), np.stack([c[1] for c in xy]), ctx.drivable)  # (4, B, S)
-            self.non_drivable[b0:b1] = ~(inside[0] & inside[1] & inside[2] & inside[3])
+            px, py = box_corner_points(blk.cx.ravel(), blk.cy.ravel(), blk.cos.ravel(), blk.sin.ravel(),
+                                       boxes.half_length, boxes.half_width)  # (4, B * S): FL, RL, RR, FR
+            inside = g.in_any(px, py, ctx.drivable)
+            self.non_drivable[b0:b1] = ~(inside[0] & inside[1] & inside[2] & inside[3]).reshape(b1 - b0, ss)
             self.oncoming[b0:b1] = ~g.in_any(blk.cx, blk.cy, ctx.route_lanes)
 
     def multiple_lanes(self, k: np.ndarray, t: np.ndarray) -> np.ndarray:

@@ -15,6 +15,10 @@ from dataclasses import dataclass
 import numpy as np
 
 from pipeline.geometry import points_in_polygon
+from pipeline.pdm.kernels import CELL_MIXED as _MIXED
+from pipeline.pdm.kernels import CELL_OUT as _OUT
+from pipeline.pdm.kernels import classify_cells, grid_cells, grid_in_any, partial_keys, unknown_cells
+from pipeline.pdm.kernels import contains_pairs as _contains_pairs
 
 # Corner order of every box array in this package (NAVSIM ``BBCoordsIndex``).
 FL, RL, RR, FR = 0, 1, 2, 3
@@ -163,6 +167,8 @@ class PolygonSet:
             each distinct vertex height of that polygon, ``yrank_start`` (M + 1,) its per-polygon offsets.
         elem_start: (M + 1,) offsets of the polygons' elementary intervals (2 n - 1 for n distinct heights);
             ``elem_ptr`` (I + 1,) / ``elem_edges`` the CSR lists of edges per elementary interval.
+        heights: the distinct vertex heights of each polygon, sorted (``ys`` of ``yrank_key``; offsets
+            ``yrank_start``).
     """
 
     ax: np.ndarray
@@ -178,6 +184,7 @@ class PolygonSet:
     elem_start: np.ndarray
     elem_ptr: np.ndarray
     elem_edges: np.ndarray
+    heights: np.ndarray
 
     @staticmethod
     def from_rings(rings: list[np.ndarray]) -> PolygonSet:
@@ -213,57 +220,33 @@ class PolygonSet:
         order = np.argsort(elem, kind="stable")
         elem_ptr = np.concatenate([[0], np.cumsum(np.bincount(elem, minlength=int(elem_start[-1])))]).astype(np.int64)
         return PolygonSet(a[:, 0].copy(), a[:, 1].copy(), b[:, 0].copy(), b[:, 1].copy(), edge_start, bbox, n_edges,
-                          ys, key, yrank_start, elem_start, elem_ptr, e[order])
+                          ys, key, yrank_start, elem_start, elem_ptr, e[order], ys[key % (g + 1)])
 
     @property
     def num(self) -> int:
         return int(self.n_edges.shape[0])
 
-    def _edges_of_pairs(self, py: np.ndarray, poly: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Expanded (pair index, edge index) of the edges whose closed y-range contains ``py[i]``, per pair i."""
-        g = len(self.ys)
-        if g == 0 or py.shape[0] == 0:
-            e = np.zeros(0, np.int64)
-            return e, e
-        r_all = np.searchsorted(self.ys, py)
-        exact_y = self.ys[np.minimum(r_all, g - 1)] == py
-        q = poly * (g + 1) + r_all
-        pos = np.searchsorted(self.yrank_key, q)
-        r = pos - self.yrank_start[poly]  # distinct heights of the polygon below py
-        n_h = self.yrank_start[poly + 1] - self.yrank_start[poly]
-        eq = exact_y & (r < n_h) & (self.yrank_key[np.minimum(pos, len(self.yrank_key) - 1)] == q)
-        inside = eq | ((r > 0) & (r < n_h))
-        elem = self.elem_start[poly] + np.where(eq, 2 * r, 2 * r - 1)
-        elem = np.where(inside, elem, 0)
-        cnt = np.where(inside, self.elem_ptr[elem + 1] - self.elem_ptr[elem], 0)
-        pair, j = _expand(cnt)
-        return pair, self.elem_edges[self.elem_ptr[elem[pair]] + j]
-
     def contains_pairs(self, px: np.ndarray, py: np.ndarray, poly: np.ndarray) -> np.ndarray:
         """Strict-interior test of point ``(px[i], py[i])`` against polygon ``poly[i]`` for 1-D pair arrays.
 
-        Non-zero winding number from the orientation ``cross(b - a, p - a)`` of each edge; a zero orientation with the
-        point inside the edge's bounding box means "on the boundary" and gives False (shapely ``contains``, exact).
+        Non-zero winding number from the orientation ``cross(b - a, p - a)`` of each edge whose closed y-range
+        contains the point's height; a zero orientation with the point inside the edge's bounding box means "on
+        the boundary" and gives False (shapely ``contains``, exact). :func:`pipeline.pdm.kernels.contains_pairs`.
         """
-        px, py, poly = np.asarray(px, np.float64), np.asarray(py, np.float64), np.asarray(poly, np.int64)
-        out = np.zeros(px.shape[0], bool)
-        pair, e = self._edges_of_pairs(py, poly)
-        if pair.size == 0:
-            return out
-        x, y = px[pair], py[pair]
-        ax, ay, bx, by = self.ax[e], self.ay[e], self.bx[e], self.by[e]
-        s = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
-        up = (ay <= y) & (by > y)
-        down = (ay > y) & (by <= y)
-        w = (up & (s > 0)).astype(np.int32) - (down & (s < 0))
-        on = ((s == 0) & (x >= np.minimum(ax, bx)) & (x <= np.maximum(ax, bx)) & (y >= np.minimum(ay, by))
-              & (y <= np.maximum(ay, by)))
-        wn = np.bincount(pair, weights=w, minlength=px.shape[0])
-        hit_on = np.bincount(pair, weights=on, minlength=px.shape[0]) > 0
-        return (wn != 0) & ~hit_on
+        px = np.ascontiguousarray(px, np.float64)
+        py = np.ascontiguousarray(py, np.float64)
+        poly = np.ascontiguousarray(poly, np.int64)
+        if px.shape[0] == 0 or self.ys.shape[0] == 0:
+            return np.zeros(px.shape[0], bool)
+        return _contains_pairs(px, py, poly, *self.edge_index)
+
+    @property
+    def edge_index(self) -> tuple[np.ndarray, ...]:
+        """The arrays the compiled point-in-polygon tests take (:mod:`pipeline.pdm.kernels`)."""
+        return (self.ax, self.ay, self.bx, self.by, self.heights, self.yrank_start, self.elem_start, self.elem_ptr,
+                self.elem_edges)
 
 
-_UNKNOWN, _IN, _OUT, _MIXED = 0, 1, 2, 3
 _BBOX_PAD_M = 1e-6
 _COLUMN_SLACK_M = 1e-4  # widening of the per-column candidate cells of an edge (far above rounding; a superset only)
 
@@ -303,9 +286,8 @@ class PolygonGrid:
             self.ny = int(np.ceil((hi[1] + h - self.y0) / h)) + 1
         self.ncell = self.nx * self.ny
         # PARTIAL (cell * M + polygon) keys, sorted (grouped by cell).
-        e, cells = self._touched_cells(np.stack([polys.ax, polys.ay], -1), np.stack([polys.bx, polys.by], -1))
-        pid = np.repeat(np.arange(m), polys.n_edges)
-        self.part_key = np.unique(cells * max(m, 1) + pid[e])
+        self.part_key = partial_keys(polys.ax, polys.ay, polys.bx, polys.by, polys.edge_start, self.x0, self.y0, h,
+                                              self.nx, self.ny, _COLUMN_SLACK_M)
         # Bounding-box index: (coarse cell * M + polygon) keys of the coarse cells each polygon's bbox overlaps.
         c = self._COARSE
         self.cnx, self.cny = -(-self.nx // c), -(-self.ny // c)
@@ -325,81 +307,6 @@ class PolygonGrid:
             self.bbox_key = np.zeros(0, np.int64)
         self._status: dict[bytes, np.ndarray] = {}
         self._mixed: dict[bytes, list[np.ndarray]] = {}
-
-    def _touched_cells(self, a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(edge index, cell) pairs whose closed square the segment a-b touches (exact segment-vs-square SAT,
-        widened by 1e-9 m).
-
-        All edges at once: each edge's cells are enumerated column by column (the segment's y-range over the
-        column's x-range, widened by ``_COLUMN_SLACK_M``: a superset of the touched cells, about twice the
-        segment's length in cells instead of its whole bounding box), and the one remaining separating axis (the
-        edge normal) is tested for every pair in one vectorised pass; the bounding-box axes hold by construction.
-        """
-        h, eps = self.cell_m, 1e-9
-        if len(a) == 0:
-            return np.zeros(0, np.int64), np.zeros(0, np.int64)
-        origin = np.array([self.x0, self.y0])
-        lo = np.floor((np.minimum(a, b) - origin - eps) / h).astype(np.int64)
-        hi = np.floor((np.maximum(a, b) - origin + eps) / h).astype(np.int64)
-        lo = np.maximum(lo, 0)
-        hi = np.minimum(hi, [self.nx - 1, self.ny - 1])
-        wx = np.maximum(hi[:, 0] - lo[:, 0] + 1, 0)
-        wy = np.maximum(hi[:, 1] - lo[:, 1] + 1, 0)
-        e, j = _expand(np.where(wy > 0, wx, 0))  # (edge, column) pairs
-        if e.size == 0:
-            return e, e
-        ix = lo[e, 0] + j
-        d = b - a
-        # the segment's y-range over the column's (slack-widened) x-range
-        x_lo = np.maximum(self.x0 + ix * h - _COLUMN_SLACK_M, np.minimum(a[e, 0], b[e, 0]))
-        x_hi = np.minimum(self.x0 + (ix + 1) * h + _COLUMN_SLACK_M, np.maximum(a[e, 0], b[e, 0]))
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            slope = d[e, 1] / d[e, 0]
-            vertical = ~np.isfinite(slope) | (np.abs(d[e, 0]) < 1e-12)  # the whole y-range
-            y0 = np.where(vertical, np.minimum(a[e, 1], b[e, 1]), a[e, 1] + slope * (x_lo - a[e, 0]))
-            y1 = np.where(vertical, np.maximum(a[e, 1], b[e, 1]), a[e, 1] + slope * (x_hi - a[e, 0]))
-        iy_lo = np.maximum(np.floor((np.minimum(y0, y1) - self.y0 - _COLUMN_SLACK_M) / h).astype(np.int64),
-                           lo[e, 1])
-        iy_hi = np.minimum(np.floor((np.maximum(y0, y1) - self.y0 + _COLUMN_SLACK_M) / h).astype(np.int64),
-                           hi[e, 1])
-        c, k = _expand(np.maximum(iy_hi - iy_lo + 1, 0))  # (column pair, row) pairs
-        e, ix, iy = e[c], ix[c], iy_lo[c] + k
-        nrm = np.stack([-d[:, 1], d[:, 0]], -1)[e]  # (P, 2)
-        cx0 = self.x0 + ix * h - a[e, 0]
-        cy0 = self.y0 + iy * h - a[e, 1]
-        # projections of the four corners on the edge normal
-        p00 = cx0 * nrm[:, 0] + cy0 * nrm[:, 1]
-        dx, dy = h * nrm[:, 0], h * nrm[:, 1]
-        p10, p01 = p00 + dx, p00 + dy
-        p11 = p10 + dy
-        pmin = np.minimum(np.minimum(p00, p10), np.minimum(p01, p11))
-        pmax = np.maximum(np.maximum(p00, p10), np.maximum(p01, p11))
-        tol = eps * (np.abs(nrm).sum(1) + 1.0)
-        touch = (pmin <= tol) & (pmax >= -tol)
-        return e[touch], iy[touch] * self.nx + ix[touch]
-
-    def cell_of(self, px: np.ndarray, py: np.ndarray) -> np.ndarray:
-        """Flat cell index of 1-D points; ``ncell`` (a sentinel) for points off the grid (outside every polygon)."""
-        inv = 1.0 / self.cell_m
-        fx = (px - self.x0) * inv
-        fy = (py - self.y0) * inv
-        if fx.size and fx.min() >= 0 and fx.max() < self.nx and fy.min() >= 0 and fy.max() < self.ny:
-            return (fy.astype(np.int64) * self.nx + fx.astype(np.int64))  # every point on the grid (NaN fails)
-        ok = (fx >= 0) & (fx < self.nx) & (fy >= 0) & (fy < self.ny)
-        cell = fy.astype(np.int64) * self.nx + fx.astype(np.int64)
-        return np.where(ok, cell, self.ncell)
-
-    def _partial_pairs(self, cells: np.ndarray, subset: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
-        """(index into ``cells``, polygon) of the PARTIAL pairs of the given cells, restricted to ``subset``."""
-        m = max(self.polys.num, 1)
-        lo = np.searchsorted(self.part_key, cells * m)
-        hi = np.searchsorted(self.part_key, (cells + 1) * m)
-        i, j = _expand(hi - lo)
-        poly = self.part_key[lo[i] + j] % m
-        if subset is not None:
-            keep = subset[poly]
-            i, poly = i[keep], poly[keep]
-        return i, poly
 
     def _bbox_pairs(self, px: np.ndarray, py: np.ndarray, subset: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """(point index, polygon) of every subset polygon whose bounding box holds the point (closed)."""
@@ -421,28 +328,15 @@ class PolygonGrid:
 
     def _classify(self, cells: np.ndarray, subset: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """IN / OUT / MIXED of distinct on-grid cells for a polygon subset, and the subset's PARTIAL pairs of those
-        cells (index into ``cells``, polygon; grouped by cell)."""
-        m = max(self.polys.num, 1)
-        pi, ppoly = self._partial_pairs(cells, subset)
-        mixed = np.zeros(cells.shape[0], bool)
-        mixed[pi] = True
-        iy, ix = np.divmod(cells, self.nx)
-        cx = self.x0 + (ix + 0.5) * self.cell_m
-        cy = self.y0 + (iy + 0.5) * self.cell_m
-        i, poly = self._bbox_pairs(cx, cy, subset)
-        if i.size:
-            key = cells[i] * m + poly
-            pos = np.minimum(np.searchsorted(self.part_key, key), max(len(self.part_key) - 1, 0))
-            untouched = self.part_key[pos] != key if len(self.part_key) else np.ones(i.size, bool)
-            i, poly = i[untouched], poly[untouched]
-        full = np.zeros(cells.shape[0], bool)
-        if i.size:
-            full[i[self.polys.contains_pairs(cx[i], cy[i], poly)]] = True
-        return np.where(full, _IN, np.where(mixed, _MIXED, _OUT)).astype(np.int8), pi, ppoly
+        cells (index into ``cells``, polygon; grouped by cell): :func:`pipeline.pdm.kernels.classify_cells`."""
+        return classify_cells(cells, subset, self.part_key, self.bbox_key, self.bbox, max(self.polys.num, 1),
+                                       self.x0, self.y0, self.cell_m, self.nx, self._COARSE * self.cell_m, self.cnx,
+                                       self.cny, *self.polys.edge_index)
 
-    def _status_of(self, cell: np.ndarray, subset: np.ndarray) -> np.ndarray:
-        """Status of the points' cells (classifying new ones); MIXED cells also get their list of the subset's
-        polygons touching them (CSR in ``self._mixed``), so that their points need no key search."""
+    def _classified(self, cell: np.ndarray, subset: np.ndarray) -> tuple[np.ndarray, list[np.ndarray]]:
+        """The subset's cell states (``ncell + 1``: the last is the off-grid sentinel, OUT) with every cell of
+        ``cell`` classified, and the CSR (slot per cell, 1-based; pointers; polygons) of the subset polygons
+        touching each MIXED cell, so that their points need no key search."""
         key = subset.tobytes()
         status = self._status.get(key)
         if status is None:
@@ -450,16 +344,11 @@ class PolygonGrid:
             status[self.ncell] = _OUT
             self._status[key] = status
             self._mixed[key] = [np.zeros(self.ncell + 1, np.int64), np.zeros(1, np.int64), np.zeros(0, np.int64)]
-        st = status[cell]
-        unknown = st == _UNKNOWN
-        if unknown.any():
-            seen = np.zeros(self.ncell + 1, bool)
-            seen[cell[unknown]] = True
-            new = np.flatnonzero(seen)
+        mix = self._mixed[key]
+        new = unknown_cells(cell, status)
+        if new.size:
             cls, pi, ppoly = self._classify(new, subset)
             status[new] = cls
-            st[unknown] = status[cell[unknown]]
-            mix = self._mixed[key]
             is_mixed = cls == _MIXED
             keep = is_mixed[pi]
             cnt = np.bincount(pi[keep], minlength=new.size)[is_mixed]
@@ -467,14 +356,7 @@ class PolygonGrid:
             slot[new[is_mixed]] = ptr.size + np.arange(cnt.size)  # 1-based slot of each new MIXED cell
             mix[1] = np.concatenate([ptr, ptr[-1] + np.cumsum(cnt)])
             mix[2] = np.concatenate([polys, ppoly[keep]])
-        return st
-
-    def _mixed_pairs(self, cells: np.ndarray, subset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(index into ``cells``, polygon) of the subset polygons touching each (MIXED, classified) cell."""
-        slot, ptr, polys = self._mixed[subset.tobytes()]
-        s = slot[cells]
-        i, j = _expand(ptr[s] - ptr[s - 1])
-        return i, polys[ptr[s - 1][i] + j]
+        return status, mix
 
     def memberships(self, px: np.ndarray, py: np.ndarray, subset: np.ndarray | None = None
                     ) -> tuple[np.ndarray, np.ndarray]:
@@ -494,14 +376,10 @@ class PolygonGrid:
         subset = np.asarray(subset, bool)
         if not subset.any():
             return np.zeros(shape, bool)
-        cell = self.cell_of(fx, fy)
-        st = self._status_of(cell, subset)
-        out = st == _IN
-        todo = np.flatnonzero(st == _MIXED)
-        if todo.size:
-            i, poly = self._mixed_pairs(cell[todo], subset)
-            inside = self.polys.contains_pairs(fx[todo[i]], fy[todo[i]], poly)
-            out[todo[i[inside]]] = True
+        fx, fy = np.ascontiguousarray(fx, np.float64), np.ascontiguousarray(fy, np.float64)
+        cell = grid_cells(fx, fy, self.x0, self.y0, 1.0 / self.cell_m, self.nx, self.ny)
+        status, (slot, ptr, polys) = self._classified(cell, subset)
+        out = grid_in_any(fx, fy, cell, status, slot, ptr, polys, *self.polys.edge_index)
         return out.reshape(shape)
 
 

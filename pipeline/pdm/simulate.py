@@ -14,7 +14,8 @@ NAVSIM's banded "jerk" matrix quirk (issues #52, #136) is kept: the regulariser 
 single true jerk term on the last pair.
 
 Layout and batching (bit-identical results): candidates are simulated as step-major columns (one contiguous row of
-K values per step and state), the profile fit runs in cache-sized blocks, and the tracker steps all rows together.
+K values per step and state), the profile fit runs in cache-sized blocks, and the tracker steps all rows together
+(one compiled pass per step, :func:`pipeline.pdm.kernels.tracker_step`; ``tan`` stays numpy's).
 Every operation is per row except the speed-fit GEMM, whose BLAS rounding depends on the operand layout and, for
 small batches, on the batch size; its operand keeps the layout it always had (column-major, batch-independent), and
 :func:`simulate` derives it from its input array exactly as before. ``wrap_angle_fast`` is numpy's float modulo
@@ -29,6 +30,7 @@ from functools import lru_cache
 
 import numpy as np
 
+from pipeline.pdm.kernels import tracker_step, yaw_rates
 from pipeline.types import PACIFICA, EgoSpec
 
 _TWO_PI = 2.0 * np.pi
@@ -45,19 +47,6 @@ def wrap_angle_fast(yaw_rad: np.ndarray) -> np.ndarray:
     if far.any():
         r[far] = y[far] % _TWO_PI
     return r - np.pi
-
-
-def _wrap(yaw_rad: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
-    """:func:`wrap_angle_fast`, with a shortcut when every ``a + pi`` lies in [0, 2 pi) (then the remainder is the
-    argument itself)."""
-    y = yaw_rad + np.pi
-    if y.min() >= 0.0 and y.max() < _TWO_PI:  # NaN fails both tests and takes the general path
-        return np.subtract(y, np.pi, out=out)
-    r = wrap_angle_fast(yaw_rad)
-    if out is None:
-        return r
-    out[...] = r
-    return out
 
 
 SIM_DT_S = 0.1
@@ -338,15 +327,6 @@ def _step_loop(ref: np.ndarray, setup: tuple[np.ndarray, ...], init: np.ndarray,
     cst = _chain_constants(hzn)
     out = np.zeros((n, len(StateCol), kk))  # step-major: one contiguous (11, B) slab per step
     out[0] = init[:, None]
-    pos = np.empty((2, kk))  # x, y stacked: the position update is one operation for both
-    pos[0] = np.zeros(kk) + init[StateCol.X]
-    pos[1] = np.zeros(kk) + init[StateCol.Y]
-    th = np.zeros(kk) + init[StateCol.YAW]
-    v = np.zeros(kk) + init[StateCol.VX]
-    a = np.zeros(kk) + init[StateCol.AX]
-    dl = np.zeros(kk) + init[StateCol.STEER]
-    om = np.zeros(kk) + init[StateCol.YAW_RATE]
-    ref_xy = np.stack([rx, ry], axis=1)  # (n, 2, B)
     q0, q1, q2 = params.q_lat
     long_gain = -1.0 / (hzn * dt * params.q_long * hzn * dt + params.r_long) * (hzn * dt) * params.q_long
     s1, s2 = cst["s1"], cst["s2"]
@@ -354,64 +334,15 @@ def _step_loop(ref: np.ndarray, setup: tuple[np.ndarray, ...], init: np.ndarray,
     b2 = hzn * dt
     c_acc = dt / (dt + params.accel_tau_s)
     c_steer = dt / (dt + params.steer_tau_s)
-    dt2, mdt, mdt2, c_b1, c_b0 = dt * dt, -dt, -dt * dt, dt * dt / wb, dt**3 / wb
     b2q2, den2 = b2 * q2, b2 * q2 * b2
-    stop_v, max_steer, stop_gain = params.stopping_speed_mps, params.max_steer_rad, -params.stopping_gain
-    ref_slow = v_ref_all <= stop_v
-    ref_slow_any = ref_slow.any(axis=1).tolist()
-    cs = np.empty((2, kk))  # cos, sin of the heading
-    np.cos(th, out=cs[0])
-    np.sin(th, out=cs[1])
-    tan_dl = np.tan(dl)
-    X, Y, YAW, VX, AX, STEER, STEER_RATE, YAW_RATE, YAW_ACC = (int(c) for c in (
-        StateCol.X, StateCol.Y, StateCol.YAW, StateCol.VX, StateCol.AX, StateCol.STEER, StateCol.STEER_RATE,
-        StateCol.YAW_RATE, StateCol.YAW_ACC))
-    assert Y == X + 1
+    consts = tuple(float(c) for c in (
+        hzn, dt, wb, q0, q1, long_gain, s1, s2, ba, bb, bc, c_acc, c_steer, dt * dt, -dt, -dt * dt, dt * dt / wb,
+        dt**3 / wb, b2q2, den2, params.stopping_speed_mps, params.max_steer_rad, -params.stopping_gain,
+        params.r_lat))
+    ref_slow = v_ref_all <= params.stopping_speed_mps
+    tan_dl = np.tan(out[0, StateCol.STEER])
     for k in range(n - 1):
-        v_ref = v_ref_all[k]
-        stop = ref_slow[k] & (v <= stop_v) if ref_slow_any[k] else None
-        if stop is not None and not stop.any():
-            stop = None  # np.where(all False, a, b) is b
-        dv = v - v_ref
-        a_cmd = long_gain * dv if stop is None else np.where(stop, stop_gain * dv, long_gain * dv)
-        # Lateral LQR: error state at the reference pose of the *current* index.
-        d = pos - ref_xy[k]
-        e_lat = -d[0] * sr_all[k] + d[1] * cr_all[k]
-        e_head = _wrap(th - rh[k])
-        al = a_cmd * dt  # linearisation speeds v_j = v + al * j
-        hv = hzn * v
-        vv = v * v
-        va = v * al
-        aa = al * al
-        p_ = dt * (hv + al * s1)  # sum_j v_j dt
-        sq = dt2 * (hv * v + 2 * v * al * s1 + aa * s2)  # sum_j (v_j dt)^2
-        q_ = p_ / wb
-        r_ = (p_ * p_ - sq) / (2 * wb)
-        b1 = c_b1 * (v * s1 + al * s2)
-        b0 = c_b0 * (vv * ba + va * bb + aa * bc)
-        ks = ksum[k]
-        g1 = mdt * (v * ks[0] + al * ks[1])
-        g0 = mdt2 * (vv * ks[2] + va * ks[3] + aa * ks[4])
-        z0 = e_lat + p_ * e_head + r_ * dl + g0
-        z1 = _wrap(e_head + q_ * dl + g1)  # NAVSIM wraps with arctan2(sin, cos): same value up to rounding
-        # z2 = steer angle, already within +-pi/3: its wrap is the identity.
-        b0q0, b1q1 = b0 * q0, b1 * q1
-        steer_rate_cmd = -(b0q0 * z0 + b1q1 * z1 + b2q2 * dl) / (b0q0 * b0 + b1q1 * b1 + den2 + params.r_lat)
-        if stop is not None:
-            steer_rate_cmd = np.where(stop, 0.0, steer_rate_cmd)
-        # Kinematic bicycle with first-order command lag; integration uses the old speed, heading and steer.
-        st = out[k + 1]
-        a_new = np.add(c_acc * (a_cmd - a), a, out=st[AX])
-        d_filt = c_steer * ((dt * steer_rate_cmd + dl) - dl) + dl
-        d_rate = np.divide(d_filt - dl, dt, out=st[STEER_RATE])
-        np.add(pos, v * cs * dt, out=st[X:Y + 1])  # x + v cos(th) dt, y + v sin(th) dt
-        th_new = _wrap(th + v * tan_dl / wb * dt, out=st[YAW])
-        v_new = np.add(v, a_new * dt, out=st[VX])
-        dl_new = np.clip(dl + d_rate * dt, -max_steer, max_steer, out=st[STEER])
-        tan_dl = np.tan(dl_new)
-        om_new = np.divide(v_new * tan_dl, wb, out=st[YAW_RATE])
-        np.divide(om_new - om, dt, out=st[YAW_ACC])
-        pos, th, v, a, dl, om = st[X:Y + 1], th_new, v_new, a_new, dl_new, om_new
-        np.cos(th, out=cs[0])
-        np.sin(th, out=cs[1])
+        tracker_step(k, rx, ry, rh, sr_all, cr_all, v_ref_all, ref_slow, ksum, out[k], out[k + 1], tan_dl, consts)
+        tan_dl = np.tan(out[k + 1, StateCol.STEER])  # numpy's tan (its SIMD rounding), not libm's
+        yaw_rates(out[k], out[k + 1], tan_dl, wb, dt)
     return out.transpose(1, 0, 2)

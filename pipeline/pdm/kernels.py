@@ -1,0 +1,569 @@
+"""Compiled (numba) inner loops of the PDM labeler, bit-identical to the numpy expressions they replace.
+
+Only IEEE arithmetic (+, -, *, /, comparisons, abs), ``sqrt``/``hypot``/``sin``/``cos`` (the same libm results as
+numpy's float64 loops) are used inside, each in the evaluation order of the numpy expression it stands for, and
+numba's default ``fastmath=False`` forbids FMA contraction and reassociation. Functions whose numpy float64 loop
+is not libm's (``tan``, ``arctan2``, ``arccos``: numpy's SIMD implementations round differently) stay in numpy.
+``tests/test_pdm_regression.py`` checks every label bit against frozen outputs.
+
+Compiled functions are cached next to this file (``__pycache__``, numba's ``cache=True``): the first run after an
+install compiles them once (about 10 s), later processes (label workers included) load them.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+BOX_HIT, BOX_MISS, BOX_UNDECIDED = 1, 2, 3  # box-pair test states (pipeline.pdm.collision)
+CELL_UNKNOWN, CELL_IN, CELL_OUT, CELL_MIXED = 0, 1, 2, 3  # grid cell states (pipeline.pdm.geometry.PolygonGrid)
+
+
+@njit(cache=True, error_model="numpy")
+def _grow_i(x, cap):
+    """``x`` copied into a longer int64 buffer (output arrays of unknown length double when full)."""
+    y = np.empty(cap, np.int64)
+    y[:x.shape[0]] = x
+    return y
+
+
+@njit(cache=True, error_model="numpy")
+def _grow_f(x, cap):
+    """``x`` copied into a longer float64 buffer."""
+    y = np.empty(cap)
+    y[:x.shape[0]] = x
+    return y
+
+
+@njit(cache=True, inline="always")
+def _lower_bound(a, x) -> int:
+    """numpy's ``searchsorted(a, x)`` (side left) on a sorted 1-D array."""
+    lo, hi = 0, a.shape[0]
+    while lo < hi:
+        mid = (lo + hi) >> 1
+        if a[mid] < x:
+            lo = mid + 1
+        else:
+            hi = mid
+    return lo
+
+
+# ------------------------------------------------------------------------------------------------ tracker
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def wrap(a: float) -> float:
+    """:func:`pipeline.pdm.simulate.wrap_angle_fast` of one value: ``(a + pi) % (2 pi) - pi`` with numpy's float
+    remainder."""
+    y = a + _PI
+    if 0.0 <= y < _TWO_PI:
+        r = y
+    elif -_TWO_PI <= y < 0.0:
+        r = y + _TWO_PI
+    elif _TWO_PI <= y < 2.0 * _TWO_PI:
+        r = y - _TWO_PI
+    elif y != y:  # NaN
+        r = y
+    else:  # Python's float modulo: numpy's remainder (fmod, then the divisor's sign)
+        r = y % _TWO_PI
+    return r - _PI
+
+
+@njit(cache=True, error_model="numpy")
+def tracker_step(k: int, rx, ry, rh, sr, cr, v_ref_all, ref_slow, ksum, st_prev, st, tan_dl, consts) -> None:
+    """One tracker + bicycle step of :func:`pipeline.pdm.simulate._step_loop` for all rows: reads the states of step
+    ``k`` (``st_prev`` (11, B)) and ``tan_dl`` (tan of their steer angles), writes step ``k + 1`` into ``st`` --
+    all columns but YAW_RATE and YAW_ACC, which need ``tan`` of the new steer angle (:func:`yaw_rates`)."""
+    (hzn, dt, wb, q0, q1, long_gain, s1, s2, ba, bb, bc, c_acc, c_steer, dt2, mdt, mdt2, c_b1, c_b0, b2q2, den2,
+     stop_v, max_steer, stop_gain, r_lat) = consts
+    n = st.shape[1]
+    for i in range(n):
+        x = st_prev[0, i]
+        y = st_prev[1, i]
+        th = st_prev[2, i]
+        v = st_prev[3, i]
+        a = st_prev[5, i]
+        dl = st_prev[7, i]
+        dv = v - v_ref_all[k, i]
+        stop = ref_slow[k, i] and v <= stop_v
+        a_cmd = stop_gain * dv if stop else long_gain * dv
+        # Lateral LQR: error state at the reference pose of the *current* index.
+        e_lat = -(x - rx[k, i]) * sr[k, i] + (y - ry[k, i]) * cr[k, i]
+        e_head = wrap(th - rh[k, i])
+        al = a_cmd * dt  # linearisation speeds v_j = v + al * j
+        hv = hzn * v
+        vv = v * v
+        va = v * al
+        aa = al * al
+        p_ = dt * (hv + al * s1)  # sum_j v_j dt
+        sq = dt2 * (hv * v + 2.0 * v * al * s1 + aa * s2)  # sum_j (v_j dt)^2
+        q_ = p_ / wb
+        r_ = (p_ * p_ - sq) / (2.0 * wb)
+        b1 = c_b1 * (v * s1 + al * s2)
+        b0 = c_b0 * (vv * ba + va * bb + aa * bc)
+        g1 = mdt * (v * ksum[k, 0, i] + al * ksum[k, 1, i])
+        g0 = mdt2 * (vv * ksum[k, 2, i] + va * ksum[k, 3, i] + aa * ksum[k, 4, i])
+        z0 = e_lat + p_ * e_head + r_ * dl + g0
+        z1 = wrap(e_head + q_ * dl + g1)  # NAVSIM wraps with arctan2(sin, cos): same value up to rounding
+        # z2 = steer angle, already within +-pi/3: its wrap is the identity.
+        b0q0 = b0 * q0
+        b1q1 = b1 * q1
+        steer_rate_cmd = -(b0q0 * z0 + b1q1 * z1 + b2q2 * dl) / (b0q0 * b0 + b1q1 * b1 + den2 + r_lat)
+        if stop:
+            steer_rate_cmd = 0.0
+        # Kinematic bicycle with first-order command lag; integration uses the old speed, heading and steer.
+        a_new = c_acc * (a_cmd - a) + a
+        d_filt = c_steer * ((dt * steer_rate_cmd + dl) - dl) + dl
+        d_rate = (d_filt - dl) / dt
+        st[5, i] = a_new
+        st[8, i] = d_rate
+        st[0, i] = x + v * math.cos(th) * dt
+        st[1, i] = y + v * math.sin(th) * dt
+        st[2, i] = wrap(th + v * tan_dl[i] / wb * dt)
+        st[3, i] = v + a_new * dt
+        d_new = dl + d_rate * dt
+        # np.clip: NaN stays NaN
+        st[7, i] = d_new if d_new != d_new else min(max(d_new, -max_steer), max_steer)
+
+
+@njit(cache=True, error_model="numpy")
+def yaw_rates(st_prev, st, tan_dl, wb: float, dt: float) -> None:
+    """YAW_RATE and YAW_ACC of step ``st`` from its speed and ``tan_dl`` = tan of its steer angle."""
+    for i in range(st.shape[1]):
+        om = st[3, i] * tan_dl[i] / wb
+        st[9, i] = om
+        st[10, i] = (om - st_prev[9, i]) / dt
+
+
+# ------------------------------------------------------------------------------------ boxes and contacts
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def box_precheck(c1x, c1y, yaw1, cos1, sin1, hl1, hw1, c2x, c2y, yaw2, cos2, sin2, hl2, hw2, margin, quick_tol,
+                 deep_m, quick) -> int:
+    """The certain part of :func:`pipeline.pdm.collision.boxes_intersect` for one pair of boxes (centre, heading and
+    its cos/sin, half length/width): HIT (inscribed circles overlap, or the boxes overlap by more than ``deep_m`` on
+    all four separating axes), MISS (bounding circles apart, or a separating axis with a gap above ``margin``) or
+    UNDECIDED (near touching: FCL decides).
+
+    ``quick``: first reject, without trigonometry, the pairs that the separating-axis test certainly rejects: the
+    relative angle's |cos| and |sin| are taken from the products of the headings' cos/sin (off by < 1e-9 for
+    headings below 1e6 rad) and the gap must exceed the margin by another ``quick_tol``, far above any difference
+    between the two evaluations -- so exactly the same pairs come out MISS, at a fraction of the cost.
+    """
+    if quick and abs(yaw1) < 1e6 and abs(yaw2) < 1e6:
+        d0 = c2x - c1x
+        d1 = c2y - c1y
+        cr = abs(cos1 * cos2 + sin1 * sin2)
+        sr = abs(sin2 * cos1 - cos2 * sin1)
+        m = margin + quick_tol
+        if (abs(d0 * cos1 + d1 * sin1) > hl1 + hl2 * cr + hw2 * sr + m
+                or abs(-d0 * sin1 + d1 * cos1) > hw1 + hl2 * sr + hw2 * cr + m
+                or abs(d0 * cos2 + d1 * sin2) > hl2 + hl1 * cr + hw1 * sr + m
+                or abs(-d0 * sin2 + d1 * cos2) > hw2 + hl1 * sr + hw1 * cr + m):
+            return BOX_MISS
+    d0 = c2x - c1x
+    d1 = c2y - c1y
+    dist = math.hypot(d0, d1)
+    if dist < min(hl1, hw1) + min(hl2, hw2) - margin:
+        return BOX_HIT
+    if not dist <= math.hypot(hl1, hw1) + math.hypot(hl2, hw2) + margin:
+        return BOX_MISS
+    rel = yaw2 - yaw1
+    cr = abs(math.cos(rel))
+    sr = abs(math.sin(rel))
+    along = abs(d0 * cos1 + d1 * sin1)
+    across = abs(-d0 * sin1 + d1 * cos1)
+    along2 = abs(d0 * cos2 + d1 * sin2)
+    across2 = abs(-d0 * sin2 + d1 * cos2)
+    r_along = hl1 + hl2 * cr + hw2 * sr
+    r_across = hw1 + hl2 * sr + hw2 * cr
+    r_along2 = hl2 + hl1 * cr + hw1 * sr
+    r_across2 = hw2 + hl1 * sr + hw1 * cr
+    if (along < r_along - deep_m and across < r_across - deep_m and along2 < r_along2 - deep_m
+            and across2 < r_across2 - deep_m):
+        return BOX_HIT
+    if (along > r_along + margin or across > r_across + margin or along2 > r_along2 + margin
+            or across2 > r_across2 + margin):
+        return BOX_MISS
+    return BOX_UNDECIDED
+
+
+@njit(cache=True, error_model="numpy")
+def precheck_pairs(c1x, c1y, yaw1, cos1, sin1, hl1, hw1, c2x, c2y, yaw2, cos2, sin2, hl2, hw2, margin, quick_tol,
+                   deep_m, quick):
+    """:func:`box_precheck` of pair arrays (P,) (half sizes too): int8 HIT / MISS / UNDECIDED."""
+    out = np.empty(c1x.shape[0], np.int8)
+    for i in range(c1x.shape[0]):
+        out[i] = box_precheck(c1x[i], c1y[i], yaw1[i], cos1[i], sin1[i], hl1[i], hw1[i], c2x[i], c2y[i], yaw2[i],
+                              cos2[i], sin2[i], hl2[i], hw2[i], margin, quick_tol, deep_m, quick)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def window_pairs(emin_x, emin_y, emax_x, emax_y, amin_x, amin_y, amax_x, amax_y, order, cluster):
+    """:func:`pipeline.pdm.collision._window_pairs` after its per-window bounds: (window, candidate, agent) of every
+    candidate whose window box meets the agent's, in (window, cluster, agent, member) order; clusters of
+    ``cluster`` consecutive candidates of ``order`` are tested first with the union of their members' boxes."""
+    kk, nw = emin_x.shape
+    na = amin_x.shape[1]
+    cap = 1024
+    o_w = np.empty(cap, np.int64)
+    o_k = np.empty(cap, np.int64)
+    o_a = np.empty(cap, np.int64)
+    n = 0
+    for w in range(nw):
+        for g0 in range(0, kk, cluster):
+            g1 = min(g0 + cluster, kk)
+            k0 = order[g0]
+            gx0, gy0, gx1, gy1 = emin_x[k0, w], emin_y[k0, w], emax_x[k0, w], emax_y[k0, w]
+            for j in range(g0 + 1, g1):
+                kj = order[j]
+                gx0 = min(gx0, emin_x[kj, w])
+                gy0 = min(gy0, emin_y[kj, w])
+                gx1 = max(gx1, emax_x[kj, w])
+                gy1 = max(gy1, emax_y[kj, w])
+            for a in range(na):
+                if not (gx0 <= amax_x[w, a] and gx1 >= amin_x[w, a] and gy0 <= amax_y[w, a]
+                        and gy1 >= amin_y[w, a]):
+                    continue
+                for j in range(g0, g1):
+                    kj = order[j]
+                    if (emin_x[kj, w] <= amax_x[w, a] and emax_x[kj, w] >= amin_x[w, a]
+                            and emin_y[kj, w] <= amax_y[w, a] and emax_y[kj, w] >= amin_y[w, a]):
+                        if n == cap:
+                            cap *= 2
+                            o_w, o_k, o_a = _grow_i(o_w, cap), _grow_i(o_k, cap), _grow_i(o_a, cap)
+                        o_w[n] = w
+                        o_k[n] = kj
+                        o_a[n] = a
+                        n += 1
+    return o_w[:n], o_k[:n], o_a[:n]
+
+
+@njit(cache=True, error_model="numpy")
+def morton_codes(x, y, x_min, y_min, cell_m):
+    """Z-order codes of points on a ``cell_m`` grid from (x_min, y_min): 16 bits per axis interleaved, cells
+    clipped to 0 .. 65535."""
+    out = np.empty(x.shape[0], np.uint64)
+    for i in range(x.shape[0]):
+        ix = np.uint64(min(max(math.floor((x[i] - x_min) / cell_m), 0.0), 65535.0))
+        iy = np.uint64(min(max(math.floor((y[i] - y_min) / cell_m), 0.0), 65535.0))
+        code = np.uint64(0)
+        for b in range(16):
+            code |= ((ix >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b)
+            code |= ((iy >> np.uint64(b)) & np.uint64(1)) << np.uint64(2 * b + 1)
+        out[i] = code
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def contact_entries(k, a, t0, t1, offsets, projected, use_moving, e_cx, e_cy, e_yaw, e_cos, e_sin, dir_x, dir_y,
+                    moving, hl1, hw1, ego_r, a_cx, a_cy, a_r, a_valid, a_yaw, a_cos, a_sin, a_hl, a_hw, margin,
+                    quick_tol, deep_m):
+    """The entries of :meth:`pipeline.pdm.collision._Scorer.entries` for pairs (candidate ``k[p]``, live agent
+    ``a[p]``) x steps ``t0 .. t1-1`` x ``offsets``, in (pair, step, offset) order: bounding circles meet at the
+    (projected) ego centre and a valid agent frame, and the box test is not a certain MISS. Returns (pair, step,
+    offset index, projected x, y, status) arrays and their length."""
+    cap = 1024
+    o_p = np.empty(cap, np.int64)
+    o_t = np.empty(cap, np.int64)
+    o_o = np.empty(cap, np.int64)
+    o_x = np.empty(cap)
+    o_y = np.empty(cap)
+    o_s = np.empty(cap, np.int8)
+    n = 0
+    n_off = offsets.shape[0]
+    for p in range(k.shape[0]):
+        kp = k[p]
+        ap = a[p]
+        for t in range(t0, t1):
+            if use_moving and not moving[kp, t]:
+                continue
+            ex = e_cx[kp, t]
+            ey = e_cy[kp, t]
+            for oi in range(n_off):
+                off = offsets[oi]
+                f = t + off
+                if not a_valid[ap, f]:
+                    continue
+                if off != 0 and projected:
+                    dt = off * 0.1
+                    qx = ex + dir_x[kp, t] * dt
+                    qy = ey + dir_y[kp, t] * dt
+                else:
+                    qx = ex
+                    qy = ey
+                dx = qx - a_cx[ap, f]
+                dy = qy - a_cy[ap, f]
+                lim = ego_r + a_r[ap, f] + margin
+                if not dx * dx + dy * dy <= lim * lim:
+                    continue
+                st = box_precheck(qx, qy, e_yaw[kp, t], e_cos[kp, t], e_sin[kp, t], hl1, hw1, a_cx[ap, f],
+                                  a_cy[ap, f], a_yaw[ap, f], a_cos[ap, f], a_sin[ap, f], a_hl[ap, f], a_hw[ap, f],
+                                  margin, quick_tol, deep_m, True)
+                if st == BOX_MISS:
+                    continue
+                if n == cap:  # grow
+                    cap *= 2
+                    o_p, o_t, o_o = _grow_i(o_p, cap), _grow_i(o_t, cap), _grow_i(o_o, cap)
+                    o_x, o_y = _grow_f(o_x, cap), _grow_f(o_y, cap)
+                    s2 = np.empty(cap, np.int8)
+                    s2[:n] = o_s[:n]
+                    o_s = s2
+                o_p[n] = p
+                o_t[n] = t
+                o_o[n] = oi
+                o_x[n] = qx
+                o_y[n] = qy
+                o_s[n] = st
+                n += 1
+    return o_p[:n], o_t[:n], o_o[:n], o_x[:n], o_y[:n], o_s[:n]
+
+
+@njit(cache=True, error_model="numpy")
+def box_corner_points(cx, cy, cos, sin, half_length, half_width):
+    """Corners FL, RL, RR, FR of boxes (N,) as (4, N) x and y (:meth:`pipeline.pdm.geometry.EgoBoxes.corner`)."""
+    n = cx.shape[0]
+    px = np.empty((4, n))
+    py = np.empty((4, n))
+    for i in range(n):
+        hc, hs = half_length * cos[i], half_length * sin[i]
+        wc, ws = half_width * cos[i], half_width * sin[i]
+        px[0, i], py[0, i] = (cx[i] + hc) - ws, (cy[i] + hs) + wc
+        px[1, i], py[1, i] = (cx[i] - hc) - ws, (cy[i] - hs) + wc
+        px[2, i], py[2, i] = (cx[i] - hc) + ws, (cy[i] - hs) - wc
+        px[3, i], py[3, i] = (cx[i] + hc) + ws, (cy[i] + hs) - wc
+    return px, py
+
+
+# ------------------------------------------------------------------------------------------ map containment
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _contains(x, y, m, ax, ay, bx, by, heights, h_start, elem_start, elem_ptr, elem_edges) -> bool:
+    """Strict-interior test of point (x, y) against polygon m over the edges of the point's elementary y-interval
+    (non-zero winding; a zero orientation inside the edge's bounding box is "on the boundary": False)."""
+    lo = h_start[m]
+    n_h = h_start[m + 1] - lo
+    a, b = lo, lo + n_h  # r = number of the polygon's distinct vertex heights below y
+    while a < b:
+        mid = (a + b) >> 1
+        if heights[mid] < y:
+            a = mid + 1
+        else:
+            b = mid
+    r = a - lo
+    if r < n_h and heights[a] == y:
+        el = elem_start[m] + 2 * r
+    elif 0 < r < n_h:
+        el = elem_start[m] + 2 * r - 1
+    else:
+        return False
+    wn = 0
+    for q in range(elem_ptr[el], elem_ptr[el + 1]):
+        e = elem_edges[q]
+        eax, eay, ebx, eby = ax[e], ay[e], bx[e], by[e]
+        s = (ebx - eax) * (y - eay) - (eby - eay) * (x - eax)
+        if eay <= y and eby > y and s > 0:
+            wn += 1
+        elif eay > y and eby <= y and s < 0:
+            wn -= 1
+        if s == 0 and min(eax, ebx) <= x <= max(eax, ebx) and min(eay, eby) <= y <= max(eay, eby):
+            return False
+    return wn != 0
+
+
+@njit(cache=True, error_model="numpy")
+def contains_pairs(px, py, poly, ax, ay, bx, by, heights, h_start, elem_start, elem_ptr, elem_edges):
+    """:meth:`pipeline.pdm.geometry.PolygonSet.contains_pairs`: point i strictly inside polygon ``poly[i]``."""
+    out = np.zeros(px.shape[0], np.bool_)
+    for i in range(px.shape[0]):
+        out[i] = _contains(px[i], py[i], poly[i], ax, ay, bx, by, heights, h_start, elem_start, elem_ptr,
+                           elem_edges)
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def partial_keys(ax, ay, bx, by, edge_start, x0, y0, h, nx, ny, slack):
+    """:class:`pipeline.pdm.geometry.PolygonGrid`'s PARTIAL keys, sorted: ``cell * M + polygon`` for every grid cell
+    whose closed square some edge of the polygon touches (exact segment-vs-square SAT widened by 1e-9 m; each edge's
+    cells enumerated column by column over the segment's slack-widened y-range, as the numpy version did)."""
+    eps = 1e-9
+    m_all = edge_start.shape[0] - 1
+    mm = max(m_all, 1)
+    ncell = nx * ny
+    last = np.full(ncell, -1, np.int64)
+    cap = 4096
+    o_c = np.empty(cap, np.int64)
+    o_m = np.empty(cap, np.int64)
+    n = 0
+    for m in range(m_all):
+        for e in range(edge_start[m], edge_start[m + 1]):
+            eax, eay, ebx, eby = ax[e], ay[e], bx[e], by[e]
+            lo_x = max(np.int64(math.floor(((min(eax, ebx) - x0) - eps) / h)), 0)
+            lo_y = max(np.int64(math.floor(((min(eay, eby) - y0) - eps) / h)), 0)
+            hi_x = min(np.int64(math.floor(((max(eax, ebx) - x0) + eps) / h)), nx - 1)
+            hi_y = min(np.int64(math.floor(((max(eay, eby) - y0) + eps) / h)), ny - 1)
+            if hi_y - lo_y + 1 <= 0:
+                continue
+            dx = ebx - eax
+            dy = eby - eay
+            slope = dy / dx
+            vertical = not np.isfinite(slope) or abs(dx) < 1e-12
+            n0, n1 = -dy, dx
+            tol = eps * (abs(n0) + abs(n1) + 1.0)
+            hx, hy = h * n0, h * n1
+            for ix in range(lo_x, hi_x + 1):
+                x_lo = max(x0 + ix * h - slack, min(eax, ebx))
+                x_hi = min(x0 + (ix + 1) * h + slack, max(eax, ebx))
+                if vertical:
+                    ya, yb = min(eay, eby), max(eay, eby)
+                else:
+                    ya, yb = eay + slope * (x_lo - eax), eay + slope * (x_hi - eax)
+                iy_lo = max(np.int64(math.floor((min(ya, yb) - y0 - slack) / h)), lo_y)
+                iy_hi = min(np.int64(math.floor((max(ya, yb) - y0 + slack) / h)), hi_y)
+                cx0 = x0 + ix * h - eax
+                for iy in range(iy_lo, iy_hi + 1):
+                    cy0 = y0 + iy * h - eay
+                    p00 = cx0 * n0 + cy0 * n1
+                    p10 = p00 + hx
+                    p01 = p00 + hy
+                    p11 = p10 + hy
+                    pmin = min(min(p00, p10), min(p01, p11))
+                    pmax = max(max(p00, p10), max(p01, p11))
+                    if pmin <= tol and pmax >= -tol:
+                        c = iy * nx + ix
+                        if last[c] != m:
+                            last[c] = m
+                            if n == cap:
+                                cap *= 2
+                                o_c, o_m = _grow_i(o_c, cap), _grow_i(o_m, cap)
+                            o_c[n] = c
+                            o_m[n] = m
+                            n += 1
+    # counting sort by cell (stable: polygons ascending within a cell) -> the sorted unique keys
+    start = np.zeros(ncell + 1, np.int64)
+    for i in range(n):
+        start[o_c[i] + 1] += 1
+    for c in range(ncell):
+        start[c + 1] += start[c]
+    keys = np.empty(n, np.int64)
+    for i in range(n):
+        c = o_c[i]
+        keys[start[c]] = c * mm + o_m[i]
+        start[c] += 1
+    return keys
+
+
+@njit(cache=True, error_model="numpy")
+def grid_cells(px, py, x0, y0, inv, nx, ny):
+    """Flat grid cell of each point (``nx * ny``, a sentinel, off the grid)."""
+    out = np.empty(px.shape[0], np.int64)
+    for i in range(px.shape[0]):
+        fx = (px[i] - x0) * inv
+        fy = (py[i] - y0) * inv
+        if fx >= 0 and fx < nx and fy >= 0 and fy < ny:
+            out[i] = np.int64(fy) * nx + np.int64(fx)
+        else:
+            out[i] = nx * ny
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def unknown_cells(cell, status):
+    """The distinct cells of ``cell`` whose status is still UNKNOWN, ascending."""
+    seen = np.zeros(status.shape[0], np.bool_)
+    cnt = 0
+    for c in cell:
+        if status[c] == CELL_UNKNOWN and not seen[c]:
+            seen[c] = True
+            cnt += 1
+    out = np.empty(cnt, np.int64)
+    j = 0
+    for c in range(status.shape[0]):
+        if seen[c]:
+            out[j] = c
+            j += 1
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def classify_cells(cells, subset, part_key, bbox_key, bbox, m, x0, y0, h, nx, coarse_h, cnx, cny, ax, ay, bx, by,
+                   heights, h_start, elem_start, elem_ptr, elem_edges):
+    """:meth:`pipeline.pdm.geometry.PolygonGrid._classify`: per distinct on-grid cell, IN (its centre strictly
+    inside a subset polygon that no edge of which touches the cell), else MIXED (a subset polygon touches it), else
+    OUT; and the subset's PARTIAL (cell index, polygon) pairs, grouped by cell."""
+    n = cells.shape[0]
+    status = np.empty(n, np.int8)
+    cap = 256
+    o_i = np.empty(cap, np.int64)
+    o_m = np.empty(cap, np.int64)
+    k = 0
+    for i in range(n):
+        c = cells[i]
+        mixed = False
+        for q in range(_lower_bound(part_key, c * m), _lower_bound(part_key, (c + 1) * m)):
+            poly = part_key[q] % m
+            if subset[poly]:
+                mixed = True
+                if k == cap:
+                    cap *= 2
+                    o_i, o_m = _grow_i(o_i, cap), _grow_i(o_m, cap)
+                o_i[k] = i
+                o_m[k] = poly
+                k += 1
+        iy = c // nx
+        ix = c - iy * nx
+        px = x0 + (ix + 0.5) * h
+        py = y0 + (iy + 0.5) * h
+        full = False
+        gx = math.floor((px - x0) / coarse_h)
+        gy = math.floor((py - y0) / coarse_h)
+        if gx >= 0 and gx < cnx and gy >= 0 and gy < cny:
+            cc = np.int64(gy * cnx + gx)
+            for q in range(_lower_bound(bbox_key, cc * m), _lower_bound(bbox_key, (cc + 1) * m)):
+                poly = bbox_key[q] % m
+                if not (px >= bbox[poly, 0] and px <= bbox[poly, 2] and py >= bbox[poly, 1]
+                        and py <= bbox[poly, 3] and subset[poly]):
+                    continue
+                key = c * m + poly
+                pos = _lower_bound(part_key, key)
+                if pos < part_key.shape[0] and part_key[pos] == key:
+                    continue  # touched: its cells are MIXED, not decided by the centre
+                if _contains(px, py, poly, ax, ay, bx, by, heights, h_start, elem_start, elem_ptr, elem_edges):
+                    full = True
+                    break
+        status[i] = CELL_IN if full else (CELL_MIXED if mixed else CELL_OUT)
+    return status, o_i[:k], o_m[:k]
+
+
+@njit(cache=True, error_model="numpy")
+def grid_in_any(px, py, cell, status, slot, ptr, mixed_polys, ax, ay, bx, by, heights, h_start, elem_start,
+                elem_ptr, elem_edges):
+    """Point strictly inside some polygon of a subset, from its classified cells: IN, OUT, or for a MIXED cell the
+    exact test against the subset polygons touching the cell (CSR ``slot`` / ``ptr`` / ``mixed_polys``)."""
+    out = np.zeros(px.shape[0], np.bool_)
+    for i in range(px.shape[0]):
+        c = cell[i]
+        st = status[c]
+        if st == CELL_IN:
+            out[i] = True
+        elif st == CELL_MIXED:
+            s = slot[c]
+            for q in range(ptr[s - 1], ptr[s]):
+                if _contains(px[i], py[i], mixed_polys[q], ax, ay, bx, by, heights, h_start, elem_start, elem_ptr,
+                             elem_edges):
+                    out[i] = True
+                    break
+    return out
+
+
+__all__ = ["wrap", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs", "morton_codes",
+           "contact_entries",
+           "box_corner_points", "contains_pairs", "partial_keys", "grid_cells", "unknown_cells", "classify_cells",
+           "grid_in_any"]
