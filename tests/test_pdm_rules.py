@@ -8,7 +8,7 @@ import pytest
 from pipeline.geometry import points_in_polygon
 from pipeline.pdm import LabelCol, build_context, collision, score
 from pipeline.pdm.collision import FclNarrowphase, boxes_intersect
-from pipeline.pdm.geometry import _COLUMN_SLACK_M, PolygonGrid, PolygonSet, box_corners
+from pipeline.pdm.geometry import _COLUMN_SLACK_M, PolygonGrid, PolygonSet, box_corners, boxes_distance
 from pipeline.pdm.kernels import partial_keys, precheck_pairs
 from pipeline.types import EgoSpec, PlainScene
 
@@ -358,6 +358,30 @@ def test_quick_rejection_never_changes_the_box_verdict():
     assert {1, 2}.issubset(set(full.tolist()))
     miss = quick == 2
     assert not _sat_overlap(c1[miss], y1[miss], hl1[miss], hw1[miss], c2[miss], y2[miss], hl2[miss], hw2[miss]).any()
+
+
+def test_box_distance_is_zero_on_overlap_and_the_boundary_gap_otherwise():
+    """PDM-Closed's leading-object distances: 0 exactly when the boxes meet (the independent SAT), otherwise the gap
+    between the two outlines (densely sampled boundary points give it to within the sampling step)."""
+    rng = np.random.default_rng(5)
+    n = 300
+    c1, c2 = rng.uniform(-4, 4, (n, 2)), rng.uniform(-4, 4, (n, 2))
+    y1, y2 = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
+    hl1, hl2 = rng.uniform(0.3, 2.5, n), rng.uniform(0.3, 2.5, n)
+    hw1, hw2 = rng.uniform(0.3, 1.2, n), rng.uniform(0.3, 1.2, n)
+    d = boxes_distance(c1, y1, hl1, hw1, c2, y2, hl2, hw2)
+    overlap = _sat_overlap(c1, y1, hl1, hw1, c2, y2, hl2, hw2)
+    np.testing.assert_array_equal(d == 0.0, overlap)
+    u = np.linspace(0.0, 1.0, 400)
+
+    def outline(c, y, hl, hw):
+        k = box_corners(c, y, hl, hw)
+        return np.concatenate([k[i] + u[:, None] * (k[(i + 1) % 4] - k[i]) for i in range(4)])
+
+    for i in np.flatnonzero(~overlap)[:60]:
+        a, b = outline(c1[i], y1[i], hl1[i], hw1[i]), outline(c2[i], y2[i], hl2[i], hw2[i])
+        brute = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min()
+        assert d[i] <= brute + 1e-12 and brute - d[i] < 0.02, (i, d[i], brute)
 
 
 def test_bad_inputs_give_clear_errors():

@@ -17,8 +17,10 @@ import numpy as np
 from pipeline.geometry import points_in_polygon
 from pipeline.pdm.kernels import CELL_MIXED as _MIXED
 from pipeline.pdm.kernels import CELL_OUT as _OUT
+from pipeline.pdm.kernels import boxes_distance as _boxes_distance
 from pipeline.pdm.kernels import classify_cells, grid_cells, grid_in_any, partial_keys, unknown_cells
 from pipeline.pdm.kernels import contains_pairs as _contains_pairs
+from pipeline.pdm.kernels import segments_box_distance as _segments_box_distance
 
 # Corner order of every box array in this package (NAVSIM ``BBCoordsIndex``).
 FL, RL, RR, FR = 0, 1, 2, 3
@@ -514,55 +516,26 @@ def segments_box_distance(p0_xy: np.ndarray, p1_xy: np.ndarray, center_xy: np.nd
     """Distance of closed segments p0 -> p1 to oriented boxes (0 when they meet), elementwise over broadcast
     shapes (``p0_xy``/``p1_xy``/``center_xy`` (..., 2), the rest (...)). In each box's frame: a Liang-Barsky clip
     tells whether the segment meets the box; otherwise the distance is the smaller of the endpoints' distances to
-    the box and the box corners' distances to the segment."""
-    c, s = np.cos(yaw_rad)[..., None], np.sin(yaw_rad)[..., None]
-    ends = np.stack(np.broadcast_arrays(p0_xy, p1_xy), axis=-2) - np.asarray(center_xy)[..., None, :]  # (..., 2, 2)
-    lx = c * ends[..., 0] + s * ends[..., 1]  # (..., 2) box-frame x of both ends
-    ly = -s * ends[..., 0] + c * ends[..., 1]
-    hl = np.asarray(half_length_m, np.float64)[..., None]
-    hw = np.asarray(half_width_m, np.float64)[..., None]
-    ax, bx, ay, by = lx[..., 0], lx[..., 1], ly[..., 0], ly[..., 1]
-    dx, dy = bx - ax, by - ay
-    # Liang-Barsky against |x| <= hl, |y| <= hw: p * t <= q for the four sides
-    p = np.stack(np.broadcast_arrays(-dx, dx, -dy, dy), -1)
-    q = np.stack(np.broadcast_arrays(ax + hl[..., 0], hl[..., 0] - ax, ay + hw[..., 0], hw[..., 0] - ay), -1)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        r = q / p
-    t_lo = np.max(np.where(p < 0, r, 0.0), axis=-1)
-    t_hi = np.min(np.where(p > 0, r, 1.0), axis=-1)
-    meets = ~np.any((p == 0) & (q < 0), axis=-1) & (t_lo <= t_hi)
-    # endpoints to the box
-    d_end = np.hypot(np.maximum(np.abs(lx) - hl, 0.0), np.maximum(np.abs(ly) - hw, 0.0)).min(-1)
-    # box corners to the segment
-    kx = _CORNER_SIGNS[:, 0] * hl  # (..., 4)
-    ky = _CORNER_SIGNS[:, 1] * hw
-    seg2 = np.maximum(dx * dx + dy * dy, 1e-300)[..., None]
-    f = np.clip(((kx - ax[..., None]) * dx[..., None] + (ky - ay[..., None]) * dy[..., None]) / seg2, 0.0, 1.0)
-    d_corner = np.hypot(kx - (ax[..., None] + f * dx[..., None]), ky - (ay[..., None] + f * dy[..., None])).min(-1)
-    return np.where(meets, 0.0, np.minimum(d_end, d_corner))
+    the box and the box corners' distances to the segment (:func:`pipeline.pdm.kernels.segments_box_distance`)."""
+    p0, p1, c = (np.asarray(v, np.float64) for v in (p0_xy, p1_xy, center_xy))
+    shape = np.broadcast_shapes(p0.shape[:-1], p1.shape[:-1], c.shape[:-1], np.shape(yaw_rad), np.shape(half_length_m),
+                                np.shape(half_width_m))
+    flat = [np.ascontiguousarray(np.broadcast_to(v, shape), np.float64).ravel() for v in (
+        p0[..., 0], p0[..., 1], p1[..., 0], p1[..., 1], c[..., 0], c[..., 1], yaw_rad, half_length_m, half_width_m)]
+    return _segments_box_distance(*flat).reshape(shape)
 
 
 def boxes_distance(center_a: np.ndarray, yaw_a: np.ndarray, hl_a, hw_a, center_b: np.ndarray, yaw_b: np.ndarray,
                    hl_b, hw_b) -> np.ndarray:
     """Distance between oriented boxes A and B, elementwise over broadcast shapes (0 when they overlap): the
-    smaller of A's edges against box B and B's edges against box A (which also covers one box inside the other),
-    in one batch of 8 segments per pair."""
-    shape = np.broadcast_shapes(np.shape(center_a)[:-1], np.shape(center_b)[:-1], np.shape(yaw_a), np.shape(yaw_b),
-                                np.shape(hl_a), np.shape(hw_a), np.shape(hl_b), np.shape(hw_b))
-    ca = np.broadcast_to(np.asarray(center_a, np.float64), shape + (2,))
-    cb = np.broadcast_to(np.asarray(center_b, np.float64), shape + (2,))
-    ya, yb, la, wa, lb, wb = (np.broadcast_to(np.asarray(v, np.float64), shape)
-                              for v in (yaw_a, yaw_b, hl_a, hw_a, hl_b, hw_b))
-    ka, kb = box_corners(ca, ya, la, wa), box_corners(cb, yb, lb, wb)  # (..., 4, 2)
-    p0 = np.concatenate([ka, kb], axis=-2)  # (..., 8, 2): A's edges, then B's
-    p1 = np.concatenate([np.roll(ka, -1, axis=-2), np.roll(kb, -1, axis=-2)], axis=-2)
-
-    # A's edges are measured against box B, B's edges against box A: per segment (..., 8), the other box's
-    # centre, heading and half sizes
-    side = np.arange(8) < 4
-    centers = np.where(side[:, None], cb[..., None, :], ca[..., None, :])
-    yaw, hl, hw = (np.where(side, vb[..., None], va[..., None]) for va, vb in ((ya, yb), (la, lb), (wa, wb)))
-    return segments_box_distance(p0, p1, centers, yaw, hl, hw).min(-1)
+    smaller of A's edges against box B and B's edges against box A (which also covers one box inside the other;
+    :func:`pipeline.pdm.kernels.boxes_distance`)."""
+    ca, cb = np.asarray(center_a, np.float64), np.asarray(center_b, np.float64)
+    shape = np.broadcast_shapes(ca.shape[:-1], cb.shape[:-1], np.shape(yaw_a), np.shape(yaw_b), np.shape(hl_a),
+                                np.shape(hw_a), np.shape(hl_b), np.shape(hw_b))
+    flat = [np.ascontiguousarray(np.broadcast_to(v, shape), np.float64).ravel() for v in (
+        ca[..., 0], ca[..., 1], yaw_a, hl_a, hw_a, cb[..., 0], cb[..., 1], yaw_b, hl_b, hw_b)]
+    return _boxes_distance(*flat).reshape(shape)
 
 
 def ego_footprint(rear_axle_pose: np.ndarray, length_m: float, width_m: float, rear_axle_to_center_m: float

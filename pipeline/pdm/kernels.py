@@ -341,6 +341,86 @@ def box_corner_points(cx, cy, cos, sin, half_length, half_width):
     return px, py
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _segment_box_distance(p0x, p0y, p1x, p1y, cx, cy, yaw, hl, hw) -> float:
+    """:func:`pipeline.pdm.geometry.segments_box_distance` of one segment and one oriented box."""
+    c = math.cos(yaw)
+    s = math.sin(yaw)
+    e0x, e0y, e1x, e1y = p0x - cx, p0y - cy, p1x - cx, p1y - cy
+    ax, bx = c * e0x + s * e0y, c * e1x + s * e1y  # box-frame ends
+    ay, by = -s * e0x + c * e0y, -s * e1x + c * e1y
+    dx, dy = bx - ax, by - ay
+    # Liang-Barsky against |x| <= hl, |y| <= hw: p * t <= q for the four sides
+    t_lo, t_hi = 0.0, 1.0
+    meets = True
+    for side in range(4):
+        if side == 0:
+            p, q = -dx, ax + hl
+        elif side == 1:
+            p, q = dx, hl - ax
+        elif side == 2:
+            p, q = -dy, ay + hw
+        else:
+            p, q = dy, hw - ay
+        if p < 0:
+            t_lo = max(t_lo, q / p)
+        elif p > 0:
+            t_hi = min(t_hi, q / p)
+        elif p == 0 and q < 0:
+            meets = False
+    if meets and t_lo <= t_hi:
+        return 0.0
+    d_end = min(math.hypot(max(abs(ax) - hl, 0.0), max(abs(ay) - hw, 0.0)),
+                math.hypot(max(abs(bx) - hl, 0.0), max(abs(by) - hw, 0.0)))
+    seg2 = max(dx * dx + dy * dy, 1e-300)
+    d_corner = np.inf
+    for corner in range(4):  # FL, RL, RR, FR
+        kx = hl if corner == 0 or corner == 3 else -hl
+        ky = hw if corner <= 1 else -hw
+        f = min(max(((kx - ax) * dx + (ky - ay) * dy) / seg2, 0.0), 1.0)
+        d_corner = min(d_corner, math.hypot(kx - (ax + f * dx), ky - (ay + f * dy)))
+    return min(d_end, d_corner)
+
+
+@njit(cache=True, error_model="numpy")
+def segments_box_distance(p0x, p0y, p1x, p1y, cx, cy, yaw, hl, hw):
+    """Distance of closed segments to oriented boxes (0 when they meet), elementwise over 1-D arrays."""
+    out = np.empty(p0x.shape[0])
+    for i in range(p0x.shape[0]):
+        out[i] = _segment_box_distance(p0x[i], p0y[i], p1x[i], p1y[i], cx[i], cy[i], yaw[i], hl[i], hw[i])
+    return out
+
+
+@njit(cache=True, error_model="numpy")
+def boxes_distance(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
+    """Distance between oriented boxes A and B (0 when they overlap), elementwise over 1-D arrays: the smaller of
+    A's edges against box B and B's edges against box A (corners as :func:`pipeline.pdm.geometry.box_corners`)."""
+    out = np.empty(ax.shape[0])
+    kx = np.empty(4)
+    ky = np.empty(4)
+    for i in range(ax.shape[0]):
+        d = np.inf
+        for side in range(2):
+            if side == 0:
+                cx, cy, yaw, hl, hw = ax[i], ay[i], ayaw[i], ahl[i], ahw[i]
+                ox, oy, oyaw, ohl, ohw = bx[i], by[i], byaw[i], bhl[i], bhw[i]
+            else:
+                cx, cy, yaw, hl, hw = bx[i], by[i], byaw[i], bhl[i], bhw[i]
+                ox, oy, oyaw, ohl, ohw = ax[i], ay[i], ayaw[i], ahl[i], ahw[i]
+            c = math.cos(yaw)
+            s = math.sin(yaw)
+            for corner in range(4):  # FL, RL, RR, FR: x + lon cos - lat sin, y + lon sin + lat cos
+                lon = hl if corner == 0 or corner == 3 else -hl
+                lat = hw if corner <= 1 else -hw
+                kx[corner] = cx + lon * c - lat * s
+                ky[corner] = cy + lon * s + lat * c
+            for e in range(4):
+                n = (e + 1) % 4
+                d = min(d, _segment_box_distance(kx[e], ky[e], kx[n], ky[n], ox, oy, oyaw, ohl, ohw))
+        out[i] = d
+    return out
+
+
 # ------------------------------------------------------------------------------------------ map containment
 
 
@@ -564,6 +644,5 @@ def grid_in_any(px, py, cell, status, slot, ptr, mixed_polys, ax, ay, bx, by, he
 
 
 __all__ = ["wrap", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs", "morton_codes",
-           "contact_entries",
-           "box_corner_points", "contains_pairs", "partial_keys", "grid_cells", "unknown_cells", "classify_cells",
-           "grid_in_any"]
+           "contact_entries", "box_corner_points", "segments_box_distance", "boxes_distance", "contains_pairs",
+           "partial_keys", "grid_cells", "unknown_cells", "classify_cells", "grid_in_any"]
