@@ -10,6 +10,7 @@ from pipeline.pdm import LabelCol, build_context, collision, score
 from pipeline.pdm.collision import FclNarrowphase, boxes_intersect
 from pipeline.pdm.geometry import _COLUMN_SLACK_M, PolygonGrid, PolygonSet, box_corners, boxes_distance
 from pipeline.pdm.kernels import partial_keys, precheck_pairs
+from pipeline.pdm.metrics import Polyline
 from pipeline.types import EgoSpec, PlainScene
 
 # Exactly representable ego dimensions, for boundary-exact cases.
@@ -382,6 +383,28 @@ def test_box_distance_is_zero_on_overlap_and_the_boundary_gap_otherwise():
         a, b = outline(c1[i], y1[i], hl1[i], hw1[i]), outline(c2[i], y2[i], hl2[i], hw2[i])
         brute = np.sqrt(((a[:, None] - b[None]) ** 2).sum(-1)).min()
         assert d[i] <= brute + 1e-12 and brute - d[i] < 0.02, (i, d[i], brute)
+
+
+def test_polyline_projection_equals_a_full_scan():
+    """Progress and distances along the centerline: the pruned search returns the first segment at the minimum
+    distance, as a scan of every segment does -- on a wiggly line, a line doubling back on itself (ties between
+    far-apart segments) and points on vertices."""
+    rng = np.random.default_rng(3)
+    t = np.linspace(0, 60, 301)
+    lines = [np.stack([t, 3 * np.sin(t / 4)], -1),
+             np.concatenate([np.stack([t, np.zeros_like(t)], -1), np.stack([t[::-1], np.full_like(t, 4.0)], -1)])]
+    for xy in lines:
+        line = Polyline(xy)
+        tie = np.stack([t, np.full_like(t, 2.0)], -1)  # equidistant from both halves of the doubled line
+        p = np.concatenate([rng.uniform([-5, -6], [65, 10], (2000, 2)), xy[::7], tie])
+        a, seg = xy[:-1], np.diff(xy, axis=0)
+        f = np.clip(((p[:, None] - a[None]) * seg[None]).sum(-1) / (seg**2).sum(-1)[None], 0.0, 1.0)
+        d2 = ((p[:, None] - (a[None] + f[..., None] * seg[None])) ** 2).sum(-1)
+        j = np.argmin(d2, axis=1)  # first minimum
+        seg_len = np.sqrt((seg**2).sum(-1))
+        s_full = np.concatenate([[0.0], np.cumsum(seg_len)])[j] + f[np.arange(len(p)), j] * seg_len[j]
+        np.testing.assert_array_equal(line.distance(p), np.sqrt(d2[np.arange(len(p)), j]))
+        np.testing.assert_allclose(line.project(p), s_full, rtol=0, atol=1e-9)
 
 
 def test_bad_inputs_give_clear_errors():

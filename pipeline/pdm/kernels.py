@@ -643,6 +643,56 @@ def grid_in_any(px, py, cell, status, slot, ptr, mixed_polys, ax, ay, bx, by, he
     return out
 
 
+# ------------------------------------------------------------------------------------------------ polylines
+
+
+@njit(cache=True, error_model="numpy")
+def polyline_nearest(px, py, ax, ay, sx, sy, seg_len2, c_center, c_radius, c_start, c_count, chunk):
+    """:meth:`pipeline.pdm.metrics.Polyline._nearest` for points (P,): per point the first segment at the minimum
+    squared distance and that distance. Chunks of ``chunk`` consecutive segments with bounding circles prune the
+    search: the chunk with the lowest bound ``|p - c| - r`` gives an upper bound (its best segment, widened by a
+    1e-9 relative + 1e-9 m slack), and every chunk whose bound does not exceed it is scanned -- the minimum and its
+    first segment are those of a full scan."""
+    n = px.shape[0]
+    m = ax.shape[0]
+    nc = c_center.shape[0]
+    jmin = np.empty(n, np.int64)
+    best = np.empty(n)
+    lb = np.empty(nc)
+    for i in range(n):
+        qx, qy = px[i], py[i]
+        c1 = 0
+        for c in range(nc):
+            dx, dy = qx - c_center[c, 0], qy - c_center[c, 1]
+            lb[c] = math.sqrt(dx * dx + dy * dy) - c_radius[c]
+            if lb[c] < lb[c1]:
+                c1 = c
+        d2_1 = np.inf
+        for o in range(chunk):
+            j = min(c_start[c1] + o, m - 1)
+            d2_1 = min(d2_1, _segment_d2(qx, qy, ax[j], ay[j], sx[j], sy[j], seg_len2[j]))
+        ub = math.sqrt(d2_1) * (1 + 1e-9) + 1e-9
+        b, bj = np.inf, -1
+        for c in range(nc):
+            if lb[c] <= ub:
+                for j in range(c_start[c], c_start[c] + c_count[c]):
+                    d2 = _segment_d2(qx, qy, ax[j], ay[j], sx[j], sy[j], seg_len2[j])
+                    if d2 < b or bj < 0:
+                        b, bj = d2, j
+        jmin[i] = bj
+        best[i] = b
+    return jmin, best
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _segment_d2(qx, qy, ax, ay, sx, sy, len2) -> float:
+    f = min(max(((qx - ax) * sx + (qy - ay) * sy) / len2, 0.0), 1.0)
+    dx = qx - (ax + f * sx)
+    dy = qy - (ay + f * sy)
+    return dx * dx + dy * dy
+
+
 __all__ = ["wrap", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs", "morton_codes",
            "contact_entries", "box_corner_points", "segments_box_distance", "boxes_distance", "contains_pairs",
-           "partial_keys", "grid_cells", "unknown_cells", "classify_cells", "grid_in_any"]
+           "partial_keys", "grid_cells", "unknown_cells", "classify_cells", "grid_in_any",
+           "polyline_nearest"]

@@ -12,6 +12,7 @@ from math import factorial
 
 import numpy as np
 
+from pipeline.pdm.kernels import polyline_nearest
 from pipeline.pdm.simulate import StateCol
 
 # Comfort bounds (NAVSIM pdm_comfort_metrics); every check is strict.
@@ -211,42 +212,14 @@ class Polyline:
         dy = qy - (ay + f * sy)
         return dx * dx + dy * dy, f
 
-    def _nearest(self, p: np.ndarray, block: int = 8192) -> tuple[np.ndarray, np.ndarray]:
-        """Arc length and distance of the nearest point for points (P, 2).
-
-        Two passes of chunk pruning: the chunk with the lowest bound gives an exact upper bound (its best segment),
-        then every chunk whose lower bound does not exceed it (with a 1e-9 relative + 1e-9 m slack, far above the
-        rounding of either bound) is scanned. The minimum and its first segment are those of a full scan.
-        """
-        n = len(p)
-        s_out = np.empty(n)
-        d_out = np.empty(n)
-        cen, rad = self._c_center, self._c_radius
-        offs = np.arange(self.chunk)
-        for lo in range(0, n, block):
-            q = p[lo:lo + block]
-            nq = len(q)
-            dc = np.sqrt((q[:, 0:1] - cen[None, :, 0]) ** 2 + (q[:, 1:2] - cen[None, :, 1]) ** 2)  # (B, chunks)
-            lb = dc - rad
-            c1 = np.argmin(lb, axis=1)
-            j1 = np.minimum(self._c_start[c1][:, None] + offs, len(self.a) - 1)  # (B, chunk), clamped tail
-            d2_1, _ = self._pair_d2_xy(np.repeat(q[:, 0], self.chunk), np.repeat(q[:, 1], self.chunk), j1.ravel())
-            ub = np.sqrt(d2_1.reshape(nq, self.chunk).min(1)) * (1 + 1e-9) + 1e-9
-            pi, ci = np.nonzero(lb <= ub[:, None])  # grouped by point, chunks ascending
-            cnt = self._c_count[ci]
-            pt = np.repeat(pi, cnt)
-            first = np.repeat(self._c_start[ci], cnt)
-            within = np.arange(int(cnt.sum())) - np.repeat(np.cumsum(cnt) - cnt, cnt)
-            j = first + within
-            d2, f = self._pair_d2_xy(q[pt, 0], q[pt, 1], j)
-            per_pt = np.bincount(pt, minlength=nq)
-            starts = np.cumsum(per_pt) - per_pt
-            best = np.minimum.reduceat(d2, starts)
-            jmin = np.minimum.reduceat(np.where(d2 == np.repeat(best, per_pt), j, np.iinfo(np.int64).max), starts)
-            _, fj = self._pair_d2(q, jmin)
-            s_out[lo:lo + block] = self.s0[jmin] + fj * self.seg_len[jmin]
-            d_out[lo:lo + block] = np.sqrt(best)
-        return s_out, d_out
+    def _nearest(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Arc length and distance of the nearest point for points (P, 2): the first segment at the minimum
+        distance, as a full scan finds it (:func:`pipeline.pdm.kernels.polyline_nearest`, with chunk pruning)."""
+        qx, qy = np.ascontiguousarray(p[:, 0], np.float64), np.ascontiguousarray(p[:, 1], np.float64)
+        jmin, best = polyline_nearest(qx, qy, self._ax, self._ay, self._sx, self._sy, self.seg_len2, self._c_center,
+                                      self._c_radius, self._c_start, self._c_count, self.chunk)
+        _, fj = self._pair_d2(p, jmin)
+        return self.s0[jmin] + fj * self.seg_len[jmin], np.sqrt(best)
 
     def _nearest_unique(self, p: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """:meth:`_nearest` over distinct points only (padded agent slots repeat one position many times)."""
