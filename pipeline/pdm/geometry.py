@@ -18,7 +18,7 @@ from pipeline.geometry import points_in_polygon
 from pipeline.pdm.kernels import CELL_MIXED as _MIXED
 from pipeline.pdm.kernels import CELL_OUT as _OUT
 from pipeline.pdm.kernels import boxes_distance as _boxes_distance
-from pipeline.pdm.kernels import classify_cells, grid_cells, grid_in_any, partial_keys, unknown_cells
+from pipeline.pdm.kernels import classify_cells, grid_cells, grid_in_any, partial_keys, slab_index, unknown_cells
 from pipeline.pdm.kernels import contains_pairs as _contains_pairs
 from pipeline.pdm.kernels import segments_box_distance as _segments_box_distance
 
@@ -165,12 +165,10 @@ class PolygonSet:
         edge_start: (M + 1,) offsets of each polygon's edges.
         bbox: (M, 4) ``xmin, ymin, xmax, ymax``.
         n_edges: (M,) edge count of each polygon.
-        ys: (G,) sorted distinct vertex heights of all polygons; ``yrank_key`` (sorted) = polygon * (G + 1) + rank of
-            each distinct vertex height of that polygon, ``yrank_start`` (M + 1,) its per-polygon offsets.
+        heights: the distinct vertex heights of each polygon, sorted; ``h_start`` (M + 1,) their per-polygon
+            offsets.
         elem_start: (M + 1,) offsets of the polygons' elementary intervals (2 n - 1 for n distinct heights);
-            ``elem_ptr`` (I + 1,) / ``elem_edges`` the CSR lists of edges per elementary interval.
-        heights: the distinct vertex heights of each polygon, sorted (``ys`` of ``yrank_key``; offsets
-            ``yrank_start``).
+            ``elem_ptr`` (I + 1,) / ``elem_edges`` the CSR lists of edges per elementary interval (ascending).
     """
 
     ax: np.ndarray
@@ -180,13 +178,11 @@ class PolygonSet:
     edge_start: np.ndarray
     bbox: np.ndarray
     n_edges: np.ndarray
-    ys: np.ndarray
-    yrank_key: np.ndarray
-    yrank_start: np.ndarray
+    heights: np.ndarray
+    h_start: np.ndarray
     elem_start: np.ndarray
     elem_ptr: np.ndarray
     elem_edges: np.ndarray
-    heights: np.ndarray
 
     @staticmethod
     def from_rings(rings: list[np.ndarray]) -> PolygonSet:
@@ -198,31 +194,16 @@ class PolygonSet:
             nxt = np.arange(len(a)) + 1
             nxt[edge_start[1:] - 1] = edge_start[:-1]  # each ring's last edge closes it
             b = a[nxt]
-            pid = np.repeat(np.arange(m), n_edges)
             st = edge_start[:-1]
             bbox = np.stack([np.minimum.reduceat(a[:, 0], st), np.minimum.reduceat(a[:, 1], st),
                              np.maximum.reduceat(a[:, 0], st), np.maximum.reduceat(a[:, 1], st)], axis=1)
         else:
             a = b = np.zeros((0, 2))
-            pid = np.zeros(0, np.int64)
             bbox = np.zeros((0, 4))
-        ys = np.unique(a[:, 1])
-        g = len(ys)
-        rank_a = np.searchsorted(ys, a[:, 1])
-        rank_b = np.searchsorted(ys, b[:, 1])
-        key = np.unique(pid * (g + 1) + rank_a)  # distinct vertex heights per polygon, sorted
-        yrank_start = np.searchsorted(key, np.arange(m + 1) * (g + 1)).astype(np.int64)
-        n_h = np.diff(yrank_start)
-        elem_start = np.concatenate([[0], np.cumsum(np.maximum(2 * n_h - 1, 0))]).astype(np.int64)
-        lo = np.searchsorted(key, pid * (g + 1) + np.minimum(rank_a, rank_b)) - yrank_start[pid]
-        hi = np.searchsorted(key, pid * (g + 1) + np.maximum(rank_a, rank_b)) - yrank_start[pid]
-        cnt = 2 * (hi - lo) + 1  # elementary intervals 2 lo .. 2 hi
-        e, j = _expand(cnt)
-        elem = elem_start[pid[e]] + 2 * lo[e] + j
-        order = np.argsort(elem, kind="stable")
-        elem_ptr = np.concatenate([[0], np.cumsum(np.bincount(elem, minlength=int(elem_start[-1])))]).astype(np.int64)
+        heights, h_start, elem_start, elem_ptr, elem_edges = slab_index(
+            np.ascontiguousarray(a[:, 1]), np.ascontiguousarray(b[:, 1]), edge_start)
         return PolygonSet(a[:, 0].copy(), a[:, 1].copy(), b[:, 0].copy(), b[:, 1].copy(), edge_start, bbox, n_edges,
-                          ys, key, yrank_start, elem_start, elem_ptr, e[order], ys[key % (g + 1)])
+                          heights, h_start, elem_start, elem_ptr, elem_edges)
 
     @property
     def num(self) -> int:
@@ -238,14 +219,14 @@ class PolygonSet:
         px = np.ascontiguousarray(px, np.float64)
         py = np.ascontiguousarray(py, np.float64)
         poly = np.ascontiguousarray(poly, np.int64)
-        if px.shape[0] == 0 or self.ys.shape[0] == 0:
+        if px.shape[0] == 0 or self.heights.shape[0] == 0:
             return np.zeros(px.shape[0], bool)
         return _contains_pairs(px, py, poly, *self.edge_index)
 
     @property
     def edge_index(self) -> tuple[np.ndarray, ...]:
         """The arrays the compiled point-in-polygon tests take (:mod:`pipeline.pdm.kernels`)."""
-        return (self.ax, self.ay, self.bx, self.by, self.heights, self.yrank_start, self.elem_start, self.elem_ptr,
+        return (self.ax, self.ay, self.bx, self.by, self.heights, self.h_start, self.elem_start, self.elem_ptr,
                 self.elem_edges)
 
 

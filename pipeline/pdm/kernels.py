@@ -469,6 +469,54 @@ def contains_pairs(px, py, poly, ax, ay, bx, by, heights, h_start, elem_start, e
 
 
 @njit(cache=True, error_model="numpy")
+def slab_index(ay, by, edge_start):
+    """The y-slab edge index of :class:`pipeline.pdm.geometry.PolygonSet`: per polygon its sorted distinct vertex
+    heights (``heights``, offsets ``h_start``) and the CSR lists (``elem_ptr`` / ``elem_edges``, edges ascending)
+    of the edges whose closed y-range contains each elementary interval (each height alone, then each open gap
+    between consecutive heights: 2 n - 1 per polygon, offsets ``elem_start``)."""
+    m_all = edge_start.shape[0] - 1
+    n_e = ay.shape[0]
+    heights = np.empty(n_e)
+    h_start = np.zeros(m_all + 1, np.int64)
+    elem_start = np.zeros(m_all + 1, np.int64)
+    lo_of = np.empty(n_e, np.int64)
+    hi_of = np.empty(n_e, np.int64)
+    n_h_all = 0
+    for m in range(m_all):
+        e0, e1 = edge_start[m], edge_start[m + 1]
+        hs = np.sort(ay[e0:e1])
+        n_h = 0
+        for i in range(hs.shape[0]):
+            if n_h == 0 or hs[i] != heights[n_h_all + n_h - 1]:
+                heights[n_h_all + n_h] = hs[i]
+                n_h += 1
+        base = n_h_all
+        for e in range(e0, e1):
+            y_lo, y_hi = min(ay[e], by[e]), max(ay[e], by[e])
+            lo_of[e] = _lower_bound(heights[base:base + n_h], y_lo)
+            hi_of[e] = _lower_bound(heights[base:base + n_h], y_hi)
+        n_h_all += n_h
+        h_start[m + 1] = n_h_all
+        elem_start[m + 1] = elem_start[m] + max(2 * n_h - 1, 0)
+    n_el = elem_start[m_all]
+    elem_ptr = np.zeros(n_el + 1, np.int64)
+    for m in range(m_all):
+        for e in range(edge_start[m], edge_start[m + 1]):
+            for el in range(elem_start[m] + 2 * lo_of[e], elem_start[m] + 2 * hi_of[e] + 1):
+                elem_ptr[el + 1] += 1
+    for el in range(n_el):
+        elem_ptr[el + 1] += elem_ptr[el]
+    fill = elem_ptr[:-1].copy()
+    elem_edges = np.empty(elem_ptr[n_el], np.int64)
+    for m in range(m_all):
+        for e in range(edge_start[m], edge_start[m + 1]):
+            for el in range(elem_start[m] + 2 * lo_of[e], elem_start[m] + 2 * hi_of[e] + 1):
+                elem_edges[fill[el]] = e
+                fill[el] += 1
+    return heights[:n_h_all].copy(), h_start, elem_start, elem_ptr, elem_edges
+
+
+@njit(cache=True, error_model="numpy")
 def partial_keys(ax, ay, bx, by, edge_start, x0, y0, h, nx, ny, slack):
     """:class:`pipeline.pdm.geometry.PolygonGrid`'s PARTIAL keys, sorted: ``cell * M + polygon`` for every grid cell
     whose closed square some edge of the polygon touches (exact segment-vs-square SAT widened by 1e-9 m; each edge's
@@ -647,6 +695,29 @@ def grid_in_any(px, py, cell, status, slot, ptr, mixed_polys, ax, ay, bx, by, he
 
 
 @njit(cache=True, error_model="numpy")
+def chunk_circles(x, y, c_start, c_count):
+    """Bounding circles of consecutive-segment chunks of a polyline (points ``c_start .. c_start + count``): centre
+    of the points' bounding box and the largest distance to it, widened by 1e-12 relative + 1e-12 m."""
+    nc = c_start.shape[0]
+    center = np.empty((nc, 2))
+    radius = np.empty(nc)
+    for c in range(nc):
+        i0, i1 = c_start[c], c_start[c] + c_count[c] + 1
+        x0, x1, y0, y1 = x[i0], x[i0], y[i0], y[i0]
+        for i in range(i0 + 1, i1):
+            x0, x1 = min(x0, x[i]), max(x1, x[i])
+            y0, y1 = min(y0, y[i]), max(y1, y[i])
+        cx, cy = 0.5 * (x0 + x1), 0.5 * (y0 + y1)
+        r = 0.0
+        for i in range(i0, i1):
+            dx, dy = x[i] - cx, y[i] - cy
+            r = max(r, math.sqrt(dx * dx + dy * dy))
+        center[c, 0], center[c, 1] = cx, cy
+        radius[c] = r * (1 + 1e-12) + 1e-12
+    return center, radius
+
+
+@njit(cache=True, error_model="numpy")
 def polyline_nearest(px, py, ax, ay, sx, sy, seg_len2, c_center, c_radius, c_start, c_count, chunk):
     """:meth:`pipeline.pdm.metrics.Polyline._nearest` for points (P,): per point the first segment at the minimum
     squared distance and that distance. Chunks of ``chunk`` consecutive segments with bounding circles prune the
@@ -694,5 +765,5 @@ def _segment_d2(qx, qy, ax, ay, sx, sy, len2) -> float:
 
 __all__ = ["wrap", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs", "morton_codes",
            "contact_entries", "box_corner_points", "segments_box_distance", "boxes_distance", "contains_pairs",
-           "partial_keys", "grid_cells", "unknown_cells", "classify_cells", "grid_in_any",
-           "polyline_nearest"]
+           "slab_index", "partial_keys", "grid_cells", "unknown_cells", "classify_cells", "grid_in_any",
+           "chunk_circles", "polyline_nearest"]

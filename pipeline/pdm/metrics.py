@@ -12,7 +12,7 @@ from math import factorial
 
 import numpy as np
 
-from pipeline.pdm.kernels import polyline_nearest
+from pipeline.pdm.kernels import chunk_circles, polyline_nearest
 from pipeline.pdm.simulate import StateCol
 
 # Comfort bounds (NAVSIM pdm_comfort_metrics); every check is strict.
@@ -192,14 +192,8 @@ class Polyline:
         starts = np.arange(0, m, chunk)
         self._c_start = starts
         self._c_count = np.minimum(chunk, m - starts)
-        cen, rad = [], []
-        for s0, n in zip(starts, self._c_count):
-            pts = self.xy[s0:s0 + n + 1]
-            c = 0.5 * (pts.min(0) + pts.max(0))
-            cen.append(c)
-            rad.append(np.sqrt(((pts - c) ** 2).sum(-1)).max() * (1 + 1e-12) + 1e-12)
-        self._c_center = np.array(cen)
-        self._c_radius = np.array(rad)
+        self._c_center, self._c_radius = chunk_circles(np.ascontiguousarray(self.xy[:, 0]),
+                                                       np.ascontiguousarray(self.xy[:, 1]), starts, self._c_count)
 
     def _pair_d2(self, q: np.ndarray, j: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Squared distance from points ``q`` (P, 2) to segments ``j`` (P,), and the foot's fraction along them."""
