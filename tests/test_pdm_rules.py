@@ -322,13 +322,17 @@ def _sat_overlap(c1, y1, hl1, hw1, c2, y2, hl2, hw2):
     return ~sep.any(1)
 
 
-def test_fcl_agrees_with_sat_on_random_pairs():
-    rng = np.random.default_rng(7)
-    n = 10_000
-    c1, c2 = rng.uniform(-3, 3, (n, 2)), rng.uniform(-3, 3, (n, 2))
+def _random_box_pairs(rng: np.random.Generator, n: int, reach_m: float) -> tuple[np.ndarray, ...]:
+    """n random box pairs (centre, heading, half length, half width of each) with centres within +-reach_m."""
+    c1, c2 = rng.uniform(-reach_m, reach_m, (n, 2)), rng.uniform(-reach_m, reach_m, (n, 2))
     y1, y2 = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
     hl1, hl2 = rng.uniform(0.2, 3.0, n), rng.uniform(0.2, 3.0, n)
     hw1, hw2 = rng.uniform(0.2, 1.5, n), rng.uniform(0.2, 1.5, n)
+    return c1, y1, hl1, hw1, c2, y2, hl2, hw2
+
+
+def test_fcl_agrees_with_sat_on_random_pairs():
+    c1, y1, hl1, hw1, c2, y2, hl2, hw2 = _random_box_pairs(np.random.default_rng(7), 10_000, 3.0)
     want = _sat_overlap(c1, y1, hl1, hw1, c2, y2, hl2, hw2)
     raw = FclNarrowphase().collide(c1, y1, 2 * hl1, 2 * hw1, c2, y2, 2 * hl2, 2 * hw2)
     np.testing.assert_array_equal(raw, want)
@@ -364,12 +368,7 @@ def test_quick_rejection_never_changes_the_box_verdict():
 def test_box_distance_is_zero_on_overlap_and_the_boundary_gap_otherwise():
     """PDM-Closed's leading-object distances: 0 exactly when the boxes meet (the independent SAT), otherwise the gap
     between the two outlines (densely sampled boundary points give it to within the sampling step)."""
-    rng = np.random.default_rng(5)
-    n = 300
-    c1, c2 = rng.uniform(-4, 4, (n, 2)), rng.uniform(-4, 4, (n, 2))
-    y1, y2 = rng.uniform(-np.pi, np.pi, n), rng.uniform(-np.pi, np.pi, n)
-    hl1, hl2 = rng.uniform(0.3, 2.5, n), rng.uniform(0.3, 2.5, n)
-    hw1, hw2 = rng.uniform(0.3, 1.2, n), rng.uniform(0.3, 1.2, n)
+    c1, y1, hl1, hw1, c2, y2, hl2, hw2 = _random_box_pairs(np.random.default_rng(5), 300, 4.0)
     d = boxes_distance(c1, y1, hl1, hw1, c2, y2, hl2, hw2)
     overlap = _sat_overlap(c1, y1, hl1, hw1, c2, y2, hl2, hw2)
     np.testing.assert_array_equal(d == 0.0, overlap)

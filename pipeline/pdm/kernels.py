@@ -430,15 +430,8 @@ def _contains(x, y, m, ax, ay, bx, by, heights, h_start, elem_start, elem_ptr, e
     (non-zero winding; a zero orientation inside the edge's bounding box is "on the boundary": False)."""
     lo = h_start[m]
     n_h = h_start[m + 1] - lo
-    a, b = lo, lo + n_h  # r = number of the polygon's distinct vertex heights below y
-    while a < b:
-        mid = (a + b) >> 1
-        if heights[mid] < y:
-            a = mid + 1
-        else:
-            b = mid
-    r = a - lo
-    if r < n_h and heights[a] == y:
+    r = _lower_bound(heights[lo:lo + n_h], y)  # the polygon's distinct vertex heights below y
+    if r < n_h and heights[lo + r] == y:
         el = elem_start[m] + 2 * r
     elif 0 < r < n_h:
         el = elem_start[m] + 2 * r - 1
