@@ -361,7 +361,8 @@ def no_at_fault_collision(ego: EgoBoxes, tracks: AgentTracks, non_drivable: np.n
         with np.errstate(invalid="ignore"):
             behind = ang > behind_rad
         abox = box_corners(np.stack([a["cx"][fn], a["cy"][fn]], -1), a["yaw"][fn], a["hl"][fn], a["hw"][fn])
-        front = segment_intersects_box(np.stack(ego.corner(FL, k, t), -1), np.stack(ego.corner(FR, k, t), -1), abox)
+        corners = ego.corners_at(k, t)
+        front = segment_intersects_box(corners[:, FL], corners[:, FR], abox)
         at_fault = ~ego_stopped & (track_stopped | (~behind & front))
         lateral = ~ego_stopped & ~track_stopped & ~behind & ~front
         if lateral.any():

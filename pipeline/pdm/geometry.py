@@ -17,8 +17,16 @@ import numpy as np
 from pipeline.geometry import points_in_polygon
 from pipeline.pdm.kernels import CELL_MIXED as _MIXED
 from pipeline.pdm.kernels import CELL_OUT as _OUT
+from pipeline.pdm.kernels import (
+    box_corner_points,
+    classify_cells,
+    grid_cells,
+    grid_in_any,
+    partial_keys,
+    slab_index,
+    unknown_cells,
+)
 from pipeline.pdm.kernels import boxes_distance as _boxes_distance
-from pipeline.pdm.kernels import classify_cells, grid_cells, grid_in_any, partial_keys, slab_index, unknown_cells
 from pipeline.pdm.kernels import contains_pairs as _contains_pairs
 from pipeline.pdm.kernels import segments_box_distance as _segments_box_distance
 
@@ -53,7 +61,7 @@ class EgoBoxes:
     ``cos``/``sin`` (computed once), the box centre ``cx, cy`` and the speed ``hypot(vx, vy)``.
 
     Every derived value uses the arithmetic of :func:`rear_axle_to_center` and :func:`box_corners`, so it is
-    bit-identical to them; corners are built per corner or per (candidate, step) pair instead of as one
+    bit-identical to them; corners are built for the (candidate, step) pairs that need them instead of as one
     (K, S, 4, 2) array.
     """
 
@@ -87,24 +95,12 @@ class EgoBoxes:
         return EgoBoxes(self.x[s], self.y[s], self.yaw[s], self.cos[s], self.sin[s], self.cx[s], self.cy[s],
                         self.speed[s], self.half_length, self.half_width)
 
-    def corner(self, which: int, k: np.ndarray | None = None, t: np.ndarray | None = None
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """x, y of one corner (FL, RL, RR or FR) for every box, or for the (candidate, step) pairs ``k``, ``t``."""
-        sel = (slice(None),) if k is None else (k, t)
-        cx, cy, c, s = self.cx[sel], self.cy[sel], self.cos[sel], self.sin[sel]
-        hl, hw = self.half_length, self.half_width
-        hc, hs, wc, ws = hl * c, hl * s, hw * c, hw * s
-        if which == FL:
-            return (cx + hc) - ws, (cy + hs) + wc
-        if which == RL:
-            return (cx - hc) - ws, (cy - hs) + wc
-        if which == RR:
-            return (cx - hc) + ws, (cy - hs) - wc
-        return (cx + hc) + ws, (cy + hs) - wc
-
     def corners_at(self, k: np.ndarray, t: np.ndarray) -> np.ndarray:
-        """(P, 4, 2) corners FL, RL, RR, FR of the boxes of (candidate, step) pairs."""
-        return np.stack([np.stack(self.corner(i, k, t), -1) for i in (FL, RL, RR, FR)], axis=1)
+        """(P, 4, 2) corners FL, RL, RR, FR of the boxes of (candidate, step) pairs
+        (:func:`pipeline.pdm.kernels.box_corner_points`)."""
+        px, py = box_corner_points(self.cx[k, t], self.cy[k, t], self.cos[k, t], self.sin[k, t], self.half_length,
+                                   self.half_width)
+        return np.stack([px.T, py.T], -1)
 
 
 def relative_angle_rad(ego_xy: np.ndarray, ego_yaw: np.ndarray, agent_xy: np.ndarray) -> np.ndarray:

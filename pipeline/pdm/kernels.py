@@ -327,7 +327,8 @@ def contact_entries(k, a, t0, t1, offsets, projected, use_moving, e_cx, e_cy, e_
 
 @njit(cache=True, error_model="numpy")
 def box_corner_points(cx, cy, cos, sin, half_length, half_width):
-    """Corners FL, RL, RR, FR of boxes (N,) as (4, N) x and y (:meth:`pipeline.pdm.geometry.EgoBoxes.corner`)."""
+    """Corners FL, RL, RR, FR of boxes (N,) as (4, N) x and y (the arithmetic of
+    :func:`pipeline.pdm.geometry.box_corners`)."""
     n = cx.shape[0]
     px = np.empty((4, n))
     py = np.empty((4, n))
