@@ -8,7 +8,14 @@ import pytest
 from pipeline.geometry import points_in_polygon
 from pipeline.pdm import LabelCol, build_context, collision, score
 from pipeline.pdm.collision import FclNarrowphase, boxes_intersect
-from pipeline.pdm.geometry import _COLUMN_SLACK_M, PolygonGrid, PolygonSet, box_corners, boxes_distance
+from pipeline.pdm.geometry import (
+    _COLUMN_SLACK_M,
+    PolygonGrid,
+    PolygonSet,
+    box_corners,
+    boxes_distance,
+    polygon_intersects_aabb,
+)
 from pipeline.pdm.kernels import partial_keys, precheck_pairs
 from pipeline.pdm.metrics import Polyline
 from pipeline.types import EgoSpec, PlainScene
@@ -404,6 +411,23 @@ def test_polyline_projection_equals_a_full_scan():
         s_full = np.concatenate([[0.0], np.cumsum(seg_len)])[j] + f[np.arange(len(p)), j] * seg_len[j]
         np.testing.assert_array_equal(line.distance(p), np.sqrt(d2[np.arange(len(p)), j]))
         np.testing.assert_allclose(line.project(p), s_full, rtol=0, atol=1e-9)
+
+
+def test_map_square_selection_predicate():
+    """The map selection's polygon-vs-square test (touching counts): a polygon crossing the square with no vertex
+    in it, one holding the whole square, touching at a corner or along a side, and missing by 1e-9 m."""
+    sq = (-10.0, -10.0, 10.0, 10.0)
+    cases = [
+        (rect(-50, -1, 50, 1), True),  # a long lane through the square, no vertex inside
+        (rect(-50, -50, 50, 50), True),  # holds the square
+        (rect(10, 10, 20, 20), True),  # touches at a corner
+        (rect(10, -5, 20, 5), True),  # touches along a side
+        (rect(10 + 1e-9, -5, 20, 5), False),
+        (np.array([[-30.0, 0.0], [0.0, -30.0], [30.0, 0.0], [0.0, 30.0]]), True),  # diamond holding the square
+        (np.array([[5.0, 30.0], [30.0, 5.0], [30.0, 30.0]]), False),  # beside it, bounding boxes overlap
+    ]
+    for ring, want in cases:
+        assert polygon_intersects_aabb(ring, *sq) is want, ring
 
 
 def test_bad_inputs_give_clear_errors():

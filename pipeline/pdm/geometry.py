@@ -23,6 +23,7 @@ from pipeline.pdm.kernels import (
     grid_cells,
     grid_in_any,
     partial_keys,
+    polygon_meets_aabb,
     slab_index,
     unknown_cells,
 )
@@ -363,23 +364,13 @@ class PolygonGrid:
 
 
 def polygon_intersects_aabb(ring: np.ndarray, xmin: float, ymin: float, xmax: float, ymax: float) -> bool:
-    """Whether a polygon ring (closed region) intersects a closed axis-aligned rectangle (touching counts)."""
-    if ring[:, 0].max() < xmin or ring[:, 0].min() > xmax or ring[:, 1].max() < ymin or ring[:, 1].min() > ymax:
+    """Whether a polygon ring (closed region) intersects a closed axis-aligned rectangle (touching counts):
+    :func:`pipeline.pdm.kernels.polygon_meets_aabb`."""
+    ring = np.asarray(ring, np.float64)
+    if len(ring) == 0:
         return False
-    inside = (ring[:, 0] >= xmin) & (ring[:, 0] <= xmax) & (ring[:, 1] >= ymin) & (ring[:, 1] <= ymax)
-    if inside.any():
-        return True
-    sq = np.array([[xmin, ymin], [xmax, ymin], [xmax, ymax], [xmin, ymax]])
-    # A rectangle corner inside (or on) the polygon: strict test plus edge checks below cover the boundary case.
-    if points_in_polygon(sq, ring).any():
-        return True
-    a = ring
-    b = np.roll(ring, -1, axis=0)
-    for k in range(4):
-        c, d = sq[k], sq[(k + 1) % 4]
-        if _segments_intersect(a, b, c, d).any():
-            return True
-    return False
+    return bool(polygon_meets_aabb(np.ascontiguousarray(ring[:, 0]), np.ascontiguousarray(ring[:, 1]), float(xmin),
+                                   float(ymin), float(xmax), float(ymax)))
 
 
 def _segments_intersect(a: np.ndarray, b: np.ndarray, c: np.ndarray, d: np.ndarray) -> np.ndarray:

@@ -685,6 +685,65 @@ def grid_in_any(px, py, cell, status, slot, ptr, mixed_polys, ax, ay, bx, by, he
     return out
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _orient(px, py, qx, qy, rx, ry) -> float:
+    return (qx - px) * (ry - py) - (qy - py) * (rx - px)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _on_segment(px, py, qx, qy, rx, ry) -> bool:
+    """r within the bounding box of p-q (r on the segment when the three are collinear)."""
+    return min(px, qx) <= rx <= max(px, qx) and min(py, qy) <= ry <= max(py, qy)
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _segments_meet(ax, ay, bx, by, cx, cy, dx, dy) -> bool:
+    """Closed segments a-b and c-d intersect (touching counts): proper crossing, or an end point on the other."""
+    o1, o2 = _orient(ax, ay, bx, by, cx, cy), _orient(ax, ay, bx, by, dx, dy)
+    o3, o4 = _orient(cx, cy, dx, dy, ax, ay), _orient(cx, cy, dx, dy, bx, by)
+    if ((o1 > 0 and o2 < 0) or (o1 < 0 and o2 > 0)) and ((o3 > 0 and o4 < 0) or (o3 < 0 and o4 > 0)):
+        return True
+    return ((o1 == 0 and _on_segment(ax, ay, bx, by, cx, cy)) or (o2 == 0 and _on_segment(ax, ay, bx, by, dx, dy))
+            or (o3 == 0 and _on_segment(cx, cy, dx, dy, ax, ay)) or (o4 == 0 and _on_segment(cx, cy, dx, dy, bx, by)))
+
+
+@njit(cache=True, error_model="numpy")
+def polygon_meets_aabb(x, y, xmin, ymin, xmax, ymax) -> bool:
+    """:func:`pipeline.pdm.geometry.polygon_intersects_aabb`: an open ring (x, y) as a closed region against a
+    closed axis-aligned rectangle (touching counts): a vertex in the rectangle, a rectangle corner strictly inside
+    the polygon (non-zero winding, not on an edge), or an edge crossing a rectangle side."""
+    n = x.shape[0]
+    if x.max() < xmin or x.min() > xmax or y.max() < ymin or y.min() > ymax:
+        return False
+    for i in range(n):
+        if xmin <= x[i] <= xmax and ymin <= y[i] <= ymax:
+            return True
+    sx = (xmin, xmax, xmax, xmin)
+    sy = (ymin, ymin, ymax, ymax)
+    for k in range(4):
+        px, py = sx[k], sy[k]
+        wn = 0
+        on = False
+        for i in range(n):
+            j = (i + 1) % n
+            s = _orient(x[i], y[i], x[j], y[j], px, py)
+            if y[i] <= py and y[j] > py and s > 0:
+                wn += 1
+            elif y[i] > py and y[j] <= py and s < 0:
+                wn -= 1
+            if s == 0 and _on_segment(x[i], y[i], x[j], y[j], px, py):
+                on = True
+        if wn != 0 and not on:
+            return True
+    for k in range(4):
+        cx, cy, dx, dy = sx[k], sy[k], sx[(k + 1) % 4], sy[(k + 1) % 4]
+        for i in range(n):
+            j = (i + 1) % n
+            if _segments_meet(x[i], y[i], x[j], y[j], cx, cy, dx, dy):
+                return True
+    return False
+
+
 # ------------------------------------------------------------------------------------------------ polylines
 
 
@@ -759,5 +818,5 @@ def _segment_d2(qx, qy, ax, ay, sx, sy, len2) -> float:
 
 __all__ = ["wrap", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs", "morton_codes",
            "contact_entries", "box_corner_points", "segments_box_distance", "boxes_distance", "contains_pairs",
-           "slab_index", "partial_keys", "grid_cells", "unknown_cells", "classify_cells", "grid_in_any",
-           "chunk_circles", "polyline_nearest"]
+           "slab_index", "polygon_meets_aabb", "partial_keys", "grid_cells", "unknown_cells", "classify_cells",
+           "grid_in_any", "chunk_circles", "polyline_nearest"]
