@@ -8,7 +8,8 @@ trajectories for every scene, as the label stage) it prints seconds per scene sp
 map, agents, centerline, PDM-Closed reference planning; the reference's own simulation and scoring ride along
 with the first ``score`` call) / simulation / map / collision (NC) / TTC / aggregation (comfort, progress
 normalisation, everything else), the total, candidates/s and the peak traced memory (tracemalloc, context +
-scoring). Times are process CPU seconds with one BLAS/OpenMP thread
+scoring). A 3 s untimed warm-up comes first (kernel loading, the core's clock). Times are process CPU seconds with
+one BLAS/OpenMP thread
 (robust on a shared machine), medians over ``--repeat`` runs; the stage split is measured in wall time inside
 ``score`` and scaled to the CPU total. ``--workers`` then labels a synthetic shard directory with the real label
 stage (``pipeline.stages.label.run_label``) inline and with 2 process workers (and the Ray backend on a local
@@ -286,7 +287,23 @@ def measure(scene: PlainScene, ego: EgoSpec, cands: np.ndarray, repeat: int) -> 
     return med
 
 
+WARM_UP_S = 3.0
+
+
+def warm_up(kinds: dict[str, list[tuple[PlainScene, EgoSpec]]], seconds: float = WARM_UP_S) -> None:
+    """Label the first scene of every kind for ``seconds`` before measuring: the compiled kernels are loaded (or
+    compiled, on the first run after an install) and the core has reached its steady clock, so the first rows are
+    not slower than the rest (they were, by up to 40 %)."""
+    cands = vocabulary(1024, np.random.default_rng(0))
+    t_end = time.perf_counter() + seconds
+    while time.perf_counter() < t_end:
+        for scenes in kinds.values():
+            scene, ego = scenes[0]
+            score(build_context(scene, ego=ego), cands)
+
+
 def label_table(kinds: dict[str, list[tuple[PlainScene, EgoSpec]]], ks: list[int], repeat: int) -> None:
+    warm_up(kinds)
     print(f"seconds per scene (CPU, one core, median of {repeat}); split: " + " / ".join(STAGES))
     print("ctx(conv) / s/sc(conv): the context and total with the PDM-Closed reference stored by convert (the label, "
           "mine and eval stages on convert's shards)")
