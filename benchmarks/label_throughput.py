@@ -9,11 +9,10 @@ map, agents, centerline, PDM-Closed reference planning; the reference's own simu
 with the first ``score`` call) / simulation / map / collision (NC) / TTC / aggregation (comfort, progress
 normalisation, everything else), the total, candidates/s and the peak traced memory (tracemalloc, context +
 scoring). A 3 s untimed warm-up comes first (kernel loading, the core's clock). Times are process CPU seconds with
-one BLAS/OpenMP thread
-(robust on a shared machine), medians over ``--repeat`` runs; the stage split is measured in wall time inside
-``score`` and scaled to the CPU total. ``--workers`` then labels a synthetic shard directory with the real label
-stage (``pipeline.stages.label.run_label``) inline and with 2 process workers (and the Ray backend on a local
-2-CPU instance when ``import ray`` works) and reports the scaling.
+one BLAS/OpenMP thread (robust on a shared machine), medians over ``--repeat`` runs; the stage split is measured in
+wall time inside ``score`` and scaled to the CPU total. ``--workers`` then labels a synthetic shard directory with
+the real label stage (``pipeline.stages.label.run_label``) inline and with 2 process workers (and the Ray backend
+on a local 2-CPU instance when ``import ray`` works) and reports the scaling.
 
 Options: ``--k 512,4096,16384 --repeat 5 --kinds straight,curve,intersection,av2 --av2 DIR --workers
 --workers-scenes 144 --workers-k 4096`` (the worker comparison needs enough shards that the workers' start-up --
