@@ -198,6 +198,11 @@ def topk_hinge_rank_loss(scores: torch.Tensor, unsafe: torch.Tensor, mask: torch
     return per.sum() / both.sum().clamp(min=1)
 
 
+# The weighted terms of the total, in the order they are summed, checked and reported (each has its ``lambda_<term>``
+# in LossConfig; "imitation" only when the model has the scorer's imitation head).
+LOSS_TERMS: tuple[str, ...] = ("pred", "factor", "score", "rank", "proposal", "imitation")
+
+
 def imitation_loss(logits: torch.Tensor, candidates: torch.Tensor, expert: torch.Tensor, mask: torch.Tensor,
                    temperature_m: float = 1.0) -> torch.Tensor:
     """logits (B, N), candidates (B, N, T, 3), expert (B, T, 3), mask (B, N) -> mean over masked candidates of
@@ -285,10 +290,7 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
         terms["imitation"] = imitation_loss(imi_logits, targets.candidates, targets.expert, mask,
                                             cfg.imitation_temperature_m)
 
-    terms["total"] = (cfg.lambda_pred * terms["pred"] + cfg.lambda_factor * terms["factor"]
-                      + cfg.lambda_score * terms["score"] + cfg.lambda_rank * terms["rank"]
-                      + cfg.lambda_proposal * terms["proposal"]
-                      + cfg.lambda_imitation * terms.get("imitation", zero))
+    terms["total"] = sum(getattr(cfg, f"lambda_{k}") * terms[k] for k in LOSS_TERMS if k in terms)
     for i, name in enumerate(factors):
         terms[f"factor_{name}"] = per_factor[i].detach()
     terms["matched_frac"] = (expert_index >= 0).float().mean().detach()

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from dawam.losses import LOSS_TERMS
 from dawam_core.io import atomic_write_text
 from pipeline.pdm.labels import REPORT_COLUMNS
 
@@ -44,8 +45,6 @@ def training_curves(metrics_path: Path, out_png: Path) -> bool:
         return False
     fig, axes = plt.subplots(1, 2, figsize=(11, 3.8))
     steps = [r["step"] for r in train]
-    from dawam.trainer import LOSS_TERMS
-
     for key in ("total",) + LOSS_TERMS:
         if key in train[0]:
             axes[0].plot(steps, [r[key] for r in train], label=key, lw=1.2)

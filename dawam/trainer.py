@@ -44,7 +44,7 @@ from dawam.checkpoint import (
 from dawam.config import EGO_NOISE_SCALE, AugmentConfig, TrainConfig
 from dawam.data import DataPaths, PlanningDataset
 from dawam.dist import resolve_device
-from dawam.losses import compute_losses, match_expert
+from dawam.losses import LOSS_TERMS, compute_losses, match_expert
 from dawam.model.dawam import DAWAM
 from dawam.run import RUN_VOCAB
 from dawam_core.config import ConfigError, to_dict
@@ -60,10 +60,6 @@ from dawam_core.manifest import write_manifest
 from pipeline.formats.shard import list_shards
 
 __all__ = ["NonFiniteLossError", "TrainForward", "Trainer", "forward_losses", "resolve_device", "train"]
-
-# Loss terms in the order they are checked and reported (the components before the total they add up to).
-LOSS_TERMS: tuple[str, ...] = ("pred", "factor", "score", "rank", "proposal", "imitation")
-
 
 class NonFiniteLossError(RuntimeError):
     """A loss term or the gradient norm went NaN/inf; training stopped before the optimiser step."""
