@@ -254,13 +254,16 @@ class _Scorer:
         eg = self.ego
         projected = dir_x is not None and len(offsets) > 1
         none = np.zeros((1, 1))
-        p, t, oi, qx, qy, status = contact_entries(
+        ints, xy = contact_entries(
             np.ascontiguousarray(k, np.int64), np.ascontiguousarray(a, np.int64), t0, t1,
             np.asarray(offsets, np.int64), projected, moving is not None, eg.cx, eg.cy, eg.yaw, eg.cos, eg.sin,
             dir_x if projected else none, dir_y if projected else none,
             moving if moving is not None else np.zeros((1, 1), bool), eg.half_length, eg.half_width, self.ego_r,
             tp["cx"], tp["cy"], tp["r"], tp["valid"], tp["yaw"], tp["cos"], tp["sin"], tp["hl"], tp["hw"],
             _MARGIN_M, _QUICK_TOL_M, _DEEP_M)
+        p, t, oi, status = np.ascontiguousarray(ints.T)
+        qx, qy = np.ascontiguousarray(xy.T)
+        status = status.astype(np.int8)
         change = np.flatnonzero(p[1:] != p[:-1]) + 1
         grp = np.concatenate([[0], change, [p.size]]).astype(np.int64) if p.size else np.zeros(1, np.int64)
         ap = a[p]

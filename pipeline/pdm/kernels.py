@@ -23,20 +23,15 @@ BOX_HIT, BOX_MISS, BOX_UNDECIDED = 1, 2, 3  # box-pair test states (pipeline.pdm
 CELL_UNKNOWN, CELL_IN, CELL_OUT, CELL_MIXED = 0, 1, 2, 3  # grid cell states (pipeline.pdm.geometry.PolygonGrid)
 
 
-@njit(cache=True, error_model="numpy")
-def _grow_i(x, cap):
-    """``x`` copied into a longer int64 buffer (output arrays of unknown length double when full)."""
-    y = np.empty(cap, np.int64)
-    y[:x.shape[0]] = x
-    return y
-
-
-@njit(cache=True, error_model="numpy")
-def _grow_f(x, cap):
-    """``x`` copied into a longer float64 buffer."""
-    y = np.empty(cap)
-    y[:x.shape[0]] = x
-    return y
+@njit(cache=True, inline="always")
+def _room(rows, n):
+    """``rows`` (R, C), or a copy with twice the rows when row ``n`` does not fit: output tables of unknown length
+    start small and double when full."""
+    if n < rows.shape[0]:
+        return rows
+    out = np.empty((2 * rows.shape[0], rows.shape[1]), rows.dtype)
+    out[:n] = rows
+    return out
 
 
 @njit(cache=True, inline="always")
@@ -57,8 +52,10 @@ def _lower_bound(a, x) -> int:
 
 @njit(cache=True, inline="always", error_model="numpy")
 def wrap(a: float) -> float:
-    """:func:`pipeline.pdm.simulate.wrap_angle_fast` of one value: ``(a + pi) % (2 pi) - pi`` with numpy's float
-    remainder."""
+    """:func:`dawam_core.se2.wrap_angle` (``(a + pi) % (2 pi) - pi``) of one value, bit for bit, without the slow
+    float modulo where it is not needed: for ``a + pi`` in [-2 pi, 4 pi) numpy's remainder is the exact ``fmod``
+    (the argument itself, or minus 2 pi by Sterbenz' lemma) plus, for negative arguments, one rounded addition of
+    2 pi -- the same operations are done here; anything else goes through the float modulo."""
     y = a + _PI
     if 0.0 <= y < _TWO_PI:
         r = y
@@ -71,6 +68,15 @@ def wrap(a: float) -> float:
     else:  # Python's float modulo: numpy's remainder (fmod, then the divisor's sign)
         r = y % _TWO_PI
     return r - _PI
+
+
+@njit(cache=True, error_model="numpy")
+def wrap_angles(a):
+    """:func:`wrap` of every value of a 1-D array."""
+    out = np.empty(a.shape[0])
+    for i in range(a.shape[0]):
+        out[i] = wrap(a[i])
+    return out
 
 
 @njit(cache=True, error_model="numpy")
@@ -211,10 +217,7 @@ def window_pairs(emin_x, emin_y, emax_x, emax_y, amin_x, amin_y, amax_x, amax_y,
     ``cluster`` consecutive candidates of ``order`` are tested first with the union of their members' boxes."""
     kk, nw = emin_x.shape
     na = amin_x.shape[1]
-    cap = 1024
-    o_w = np.empty(cap, np.int64)
-    o_k = np.empty(cap, np.int64)
-    o_a = np.empty(cap, np.int64)
+    out = np.empty((1024, 3), np.int64)
     n = 0
     for w in range(nw):
         for g0 in range(0, kk, cluster):
@@ -235,14 +238,10 @@ def window_pairs(emin_x, emin_y, emax_x, emax_y, amin_x, amin_y, amax_x, amax_y,
                     kj = order[j]
                     if (emin_x[kj, w] <= amax_x[w, a] and emax_x[kj, w] >= amin_x[w, a]
                             and emin_y[kj, w] <= amax_y[w, a] and emax_y[kj, w] >= amin_y[w, a]):
-                        if n == cap:
-                            cap *= 2
-                            o_w, o_k, o_a = _grow_i(o_w, cap), _grow_i(o_k, cap), _grow_i(o_a, cap)
-                        o_w[n] = w
-                        o_k[n] = kj
-                        o_a[n] = a
+                        out = _room(out, n)
+                        out[n, 0], out[n, 1], out[n, 2] = w, kj, a
                         n += 1
-    return o_w[:n], o_k[:n], o_a[:n]
+    return out[:n, 0].copy(), out[:n, 1].copy(), out[:n, 2].copy()
 
 
 @njit(cache=True, error_model="numpy")
@@ -268,14 +267,9 @@ def contact_entries(k, a, t0, t1, offsets, projected, use_moving, e_cx, e_cy, e_
     """The entries of :meth:`pipeline.pdm.collision._Scorer.entries` for pairs (candidate ``k[p]``, live agent
     ``a[p]``) x steps ``t0 .. t1-1`` x ``offsets``, in (pair, step, offset) order: bounding circles meet at the
     (projected) ego centre and a valid agent frame, and the box test is not a certain MISS. Returns (pair, step,
-    offset index, projected x, y, status) arrays and their length."""
-    cap = 1024
-    o_p = np.empty(cap, np.int64)
-    o_t = np.empty(cap, np.int64)
-    o_o = np.empty(cap, np.int64)
-    o_x = np.empty(cap)
-    o_y = np.empty(cap)
-    o_s = np.empty(cap, np.int8)
+    offset index, status) as the columns of an int64 table, and the projected (x, y) as those of a float table."""
+    ints = np.empty((1024, 4), np.int64)
+    xy = np.empty((1024, 2))
     n = 0
     n_off = offsets.shape[0]
     for p in range(k.shape[0]):
@@ -308,21 +302,11 @@ def contact_entries(k, a, t0, t1, offsets, projected, use_moving, e_cx, e_cy, e_
                                   margin, quick_tol, deep_m, True)
                 if st == BOX_MISS:
                     continue
-                if n == cap:  # grow
-                    cap *= 2
-                    o_p, o_t, o_o = _grow_i(o_p, cap), _grow_i(o_t, cap), _grow_i(o_o, cap)
-                    o_x, o_y = _grow_f(o_x, cap), _grow_f(o_y, cap)
-                    s2 = np.empty(cap, np.int8)
-                    s2[:n] = o_s[:n]
-                    o_s = s2
-                o_p[n] = p
-                o_t[n] = t
-                o_o[n] = oi
-                o_x[n] = qx
-                o_y[n] = qy
-                o_s[n] = st
+                ints, xy = _room(ints, n), _room(xy, n)
+                ints[n, 0], ints[n, 1], ints[n, 2], ints[n, 3] = p, t, oi, st
+                xy[n, 0], xy[n, 1] = qx, qy
                 n += 1
-    return o_p[:n], o_t[:n], o_o[:n], o_x[:n], o_y[:n], o_s[:n]
+    return ints[:n], xy[:n]
 
 
 @njit(cache=True, error_model="numpy")
@@ -520,9 +504,7 @@ def partial_keys(ax, ay, bx, by, edge_start, x0, y0, h, nx, ny, slack):
     mm = max(m_all, 1)
     ncell = nx * ny
     last = np.full(ncell, -1, np.int64)
-    cap = 4096
-    o_c = np.empty(cap, np.int64)
-    o_m = np.empty(cap, np.int64)
+    pairs = np.empty((4096, 2), np.int64)  # (cell, polygon)
     n = 0
     for m in range(m_all):
         for e in range(edge_start[m], edge_start[m + 1]):
@@ -562,22 +544,19 @@ def partial_keys(ax, ay, bx, by, edge_start, x0, y0, h, nx, ny, slack):
                         c = iy * nx + ix
                         if last[c] != m:
                             last[c] = m
-                            if n == cap:
-                                cap *= 2
-                                o_c, o_m = _grow_i(o_c, cap), _grow_i(o_m, cap)
-                            o_c[n] = c
-                            o_m[n] = m
+                            pairs = _room(pairs, n)
+                            pairs[n, 0], pairs[n, 1] = c, m
                             n += 1
     # counting sort by cell (stable: polygons ascending within a cell) -> the sorted unique keys
     start = np.zeros(ncell + 1, np.int64)
     for i in range(n):
-        start[o_c[i] + 1] += 1
+        start[pairs[i, 0] + 1] += 1
     for c in range(ncell):
         start[c + 1] += start[c]
     keys = np.empty(n, np.int64)
     for i in range(n):
-        c = o_c[i]
-        keys[start[c]] = c * mm + o_m[i]
+        c = pairs[i, 0]
+        keys[start[c]] = c * mm + pairs[i, 1]
         start[c] += 1
     return keys
 
@@ -622,9 +601,7 @@ def classify_cells(cells, subset, part_key, bbox_key, bbox, m, x0, y0, h, nx, co
     OUT; and the subset's PARTIAL (cell index, polygon) pairs, grouped by cell."""
     n = cells.shape[0]
     status = np.empty(n, np.int8)
-    cap = 256
-    o_i = np.empty(cap, np.int64)
-    o_m = np.empty(cap, np.int64)
+    pairs = np.empty((256, 2), np.int64)  # (cell index, polygon)
     k = 0
     for i in range(n):
         c = cells[i]
@@ -633,11 +610,8 @@ def classify_cells(cells, subset, part_key, bbox_key, bbox, m, x0, y0, h, nx, co
             poly = part_key[q] % m
             if subset[poly]:
                 mixed = True
-                if k == cap:
-                    cap *= 2
-                    o_i, o_m = _grow_i(o_i, cap), _grow_i(o_m, cap)
-                o_i[k] = i
-                o_m[k] = poly
+                pairs = _room(pairs, k)
+                pairs[k, 0], pairs[k, 1] = i, poly
                 k += 1
         iy = c // nx
         ix = c - iy * nx
@@ -661,7 +635,7 @@ def classify_cells(cells, subset, part_key, bbox_key, bbox, m, x0, y0, h, nx, co
                     full = True
                     break
         status[i] = CELL_IN if full else (CELL_MIXED if mixed else CELL_OUT)
-    return status, o_i[:k], o_m[:k]
+    return status, pairs[:k, 0].copy(), pairs[:k, 1].copy()
 
 
 @njit(cache=True, error_model="numpy")
@@ -816,7 +790,7 @@ def _segment_d2(qx, qy, ax, ay, sx, sy, len2) -> float:
     return dx * dx + dy * dy
 
 
-__all__ = ["wrap", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs", "morton_codes",
-           "contact_entries", "box_corner_points", "segments_box_distance", "boxes_distance", "contains_pairs",
-           "slab_index", "polygon_meets_aabb", "partial_keys", "grid_cells", "unknown_cells", "classify_cells",
-           "grid_in_any", "chunk_circles", "polyline_nearest"]
+__all__ = ["wrap", "wrap_angles", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs",
+           "morton_codes", "contact_entries", "box_corner_points", "segments_box_distance", "boxes_distance",
+           "contains_pairs", "slab_index", "polygon_meets_aabb", "partial_keys", "grid_cells", "unknown_cells",
+           "classify_cells", "grid_in_any", "chunk_circles", "polyline_nearest"]

@@ -19,7 +19,7 @@ K values per step and state), the profile fit runs in cache-sized blocks, and th
 Every operation is per row except the speed-fit GEMM, whose BLAS rounding depends on the operand layout and, for
 small batches, on the batch size; its operand keeps the layout it always had (column-major, batch-independent), and
 :func:`simulate` derives it from its input array exactly as before. ``wrap_angle_fast`` is numpy's float modulo
-reproduced bit for bit where the argument is within one turn (most of the calls).
+reproduced bit for bit (compiled).
 """
 
 from __future__ import annotations
@@ -30,23 +30,15 @@ from functools import lru_cache
 
 import numpy as np
 
-from pipeline.pdm.kernels import tracker_step, yaw_rates
+from pipeline.pdm.kernels import tracker_step, wrap_angles, yaw_rates
 from pipeline.types import PACIFICA, EgoSpec
-
-_TWO_PI = 2.0 * np.pi
 
 
 def wrap_angle_fast(yaw_rad: np.ndarray) -> np.ndarray:
-    """:func:`dawam_core.se2.wrap_angle` (``(a + pi) % (2 pi) - pi``), bit for bit, without the slow float modulo
-    where it is not needed: for ``a + pi`` in [-2 pi, 4 pi) numpy's remainder is the exact ``fmod`` (the argument
-    itself, or minus 2 pi by Sterbenz' lemma) plus, for negative arguments, one rounded addition of 2 pi -- the same
-    operations are done here; anything else (and non-finite values) goes through numpy's remainder."""
-    y = np.asarray(yaw_rad, np.float64) + np.pi
-    r = np.where(y < 0.0, y + _TWO_PI, np.where(y >= _TWO_PI, y - _TWO_PI, y))
-    far = ~((y >= -_TWO_PI) & (y < 2.0 * _TWO_PI))
-    if far.any():
-        r[far] = y[far] % _TWO_PI
-    return r - np.pi
+    """:func:`dawam_core.se2.wrap_angle` (``(a + pi) % (2 pi) - pi``), bit for bit and fast
+    (:func:`pipeline.pdm.kernels.wrap`, elementwise); any shape."""
+    a = np.asarray(yaw_rad, np.float64)
+    return wrap_angles(np.ascontiguousarray(a).ravel()).reshape(a.shape)
 
 
 SIM_DT_S = 0.1
