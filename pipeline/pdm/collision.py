@@ -189,7 +189,7 @@ class AgentTracks:
         return tuple(out)
 
 
-def _cluster_order(ego: EgoBoxes) -> np.ndarray:
+def cluster_order(ego: EgoBoxes) -> np.ndarray:
     """Candidates sorted so that consecutive ones end close together (a Morton order of the final box centre, 4 m
     cells): clusters of consecutive candidates then have tight swept boxes."""
     x, y = np.ascontiguousarray(ego.cx[:, -1]), np.ascontiguousarray(ego.cy[:, -1])
@@ -337,11 +337,11 @@ class CollisionResult:
 
 def no_at_fault_collision(ego: EgoBoxes, tracks: AgentTracks, non_drivable: np.ndarray,
                           multiple_lanes: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                          narrow: FclNarrowphase) -> CollisionResult:
+                          narrow: FclNarrowphase, order: np.ndarray | None = None) -> CollisionResult:
     """NAVSIM's ``_calculate_no_at_fault_collision`` for K candidates over S = 41 steps.
 
     ``non_drivable`` (K, S) bool; ``multiple_lanes(k, t)`` evaluates the MULTIPLE_LANES flag lazily for pair arrays
-    (only lateral contacts need it).
+    (only lateral contacts need it). ``order``: the candidates' :func:`cluster_order`, when the caller has it.
     """
     kk, ss = ego.speed.shape
     nc = np.ones(kk)
@@ -376,7 +376,7 @@ def no_at_fault_collision(ego: EgoBoxes, tracks: AgentTracks, non_drivable: np.n
         return at_fault & (val == 0.0), {"at_fault": at_fault, "val": val}
 
     starts = np.arange(0, steps, WINDOW_STEPS)
-    order = _cluster_order(ego)
+    order = cluster_order(ego) if order is None else order
     w, wk, wa = _window_pairs(ego.cx, ego.cy, ego.cx, ego.cy, steps, sc.ego_r, tracks.window_bounds(starts, steps, 0),
                               order)
     bounds = np.searchsorted(w, np.arange(len(starts) + 1))
@@ -422,13 +422,15 @@ def _relative_angle(ego: EgoBoxes, kt: np.ndarray, agent_x: np.ndarray, agent_y:
 def time_to_collision(ego: EgoBoxes, tracks: AgentTracks, num_steps: int, non_drivable: np.ndarray,
                       multiple_lanes: Callable[[np.ndarray, np.ndarray], np.ndarray],
                       rear_in_intersection: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                      narrow: FclNarrowphase) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+                      narrow: FclNarrowphase, order: np.ndarray | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """NAVSIM's ``_calculate_ttc``: returns (ttc (K,) {0, 1}, first violating step (K,), inf = none, and the agent
     column of that violation (K,), -1 = none: the first in (step, offset) order; several agents at the same step and
     offset, which NAVSIM orders by its STRtree, give the lowest column).
 
     Ego steps ``0 .. num_steps-1`` (v1: 41, v2: 32); each ego box is translated (not rotated) by speed * dt along its
-    heading for dt = 0, 0.3, 0.6, 0.9 s and checked against the agents at frame ``t + offset``.
+    heading for dt = 0, 0.3, 0.6, 0.9 s and checked against the agents at frame ``t + offset``. ``order``: the
+    candidates' :func:`cluster_order`, when the caller has it.
     """
     kk, ss = ego.speed.shape
     ttc = np.ones(kk)
@@ -463,7 +465,7 @@ def time_to_collision(ego: EgoBoxes, tracks: AgentTracks, num_steps: int, non_dr
     far_x = ego.cx[:, :steps] + dir_x[:, :steps] * (max(TTC_OFFSETS) * 0.1)
     far_y = ego.cy[:, :steps] + dir_y[:, :steps] * (max(TTC_OFFSETS) * 0.1)
     starts = np.arange(0, steps, WINDOW_STEPS)
-    order = _cluster_order(ego)
+    order = cluster_order(ego) if order is None else order
     w, wk, wa = _window_pairs(np.minimum(ego.cx[:, :steps], far_x), np.minimum(ego.cy[:, :steps], far_y),
                               np.maximum(ego.cx[:, :steps], far_x), np.maximum(ego.cy[:, :steps], far_y), steps,
                               sc.ego_r, tracks.window_bounds(starts, steps, max(TTC_OFFSETS)), order)

@@ -10,7 +10,7 @@ import time
 
 import numpy as np
 
-from pipeline.pdm.collision import FclNarrowphase, no_at_fault_collision, time_to_collision
+from pipeline.pdm.collision import FclNarrowphase, cluster_order, no_at_fault_collision, time_to_collision
 from pipeline.pdm.context import SceneContext
 from pipeline.pdm.geometry import EgoBoxes, boxes_intersect_polygon
 from pipeline.pdm.kernels import box_corner_points
@@ -133,11 +133,12 @@ def evaluate_states(ctx: SceneContext, states: np.ndarray, timings: dict | None 
     timings["map"] = timings.get("map", 0.0) + (t1 - t0)
 
     narrow = FclNarrowphase()
-    col = no_at_fault_collision(boxes, ctx.tracks, areas.non_drivable, areas.multiple_lanes, narrow)
+    order = cluster_order(boxes)  # the broadphase's candidate order, shared by NC and TTC
+    col = no_at_fault_collision(boxes, ctx.tracks, areas.non_drivable, areas.multiple_lanes, narrow, order)
     t2 = time.perf_counter()
     timings["collision"] = timings.get("collision", 0.0) + (t2 - t1)
     ttc, ttc_step, ttc_agent = time_to_collision(boxes, ctx.tracks, ctx.ttc_steps, areas.non_drivable,
-                                                 areas.multiple_lanes, areas.rear_in_intersection, narrow)
+                                                 areas.multiple_lanes, areas.rear_in_intersection, narrow, order)
     t3 = time.perf_counter()
     timings["ttc"] = timings.get("ttc", 0.0) + (t3 - t2)
     timings["fcl_calls"] = timings.get("fcl_calls", 0) + narrow.calls
