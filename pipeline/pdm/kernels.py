@@ -3,7 +3,9 @@
 Only IEEE arithmetic (+, -, *, /, comparisons, abs), ``sqrt``/``hypot``/``sin``/``cos`` (the same libm results as
 numpy's float64 loops) are used inside, each in the evaluation order of the numpy expression it stands for, and
 numba's default ``fastmath=False`` forbids FMA contraction and reassociation. Functions whose numpy float64 loop
-is not libm's (``tan``, ``arctan2``, ``arccos``: numpy's SIMD implementations round differently) stay in numpy.
+is not libm's (``tan``, ``arctan2``, ``arccos``, ``power``: numpy's SIMD implementations round differently) stay in
+numpy, called between kernels (numba's ``objmode`` would call them from inside one, but costs about 25 µs per
+entry in a kernel this size, more than the Python loop it saves).
 ``tests/test_pdm_regression.py`` checks every label bit against frozen outputs.
 
 Compiled functions are cached next to this file (``__pycache__``, numba's ``cache=True``): the first run after an
@@ -376,33 +378,35 @@ def segments_box_distance(p0x, p0y, p1x, p1y, cx, cy, yaw, hl, hw):
     return out
 
 
+@njit(cache=True, inline="always", error_model="numpy")
+def _edges_box_distance(cx, cy, yaw, hl, hw, ox, oy, oyaw, ohl, ohw) -> float:
+    """The smallest distance of box (cx, cy, yaw, hl, hw)'s four edges to box O (corners as
+    :func:`pipeline.pdm.geometry.box_corners`: FL, RL, RR, FR; x + lon cos - lat sin, y + lon sin + lat cos)."""
+    c = math.cos(yaw)
+    s = math.sin(yaw)
+    flx, fly = cx + hl * c - hw * s, cy + hl * s + hw * c
+    rlx, rly = cx + -hl * c - hw * s, cy + -hl * s + hw * c
+    rrx, rry = cx + -hl * c - -hw * s, cy + -hl * s + -hw * c
+    frx, fry = cx + hl * c - -hw * s, cy + hl * s + -hw * c
+    d = _segment_box_distance(flx, fly, rlx, rly, ox, oy, oyaw, ohl, ohw)
+    d = min(d, _segment_box_distance(rlx, rly, rrx, rry, ox, oy, oyaw, ohl, ohw))
+    d = min(d, _segment_box_distance(rrx, rry, frx, fry, ox, oy, oyaw, ohl, ohw))
+    return min(d, _segment_box_distance(frx, fry, flx, fly, ox, oy, oyaw, ohl, ohw))
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _box_distance(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw) -> float:
+    """Distance between oriented boxes A and B (0 when they overlap): A's edges against B, B's edges against A."""
+    return min(_edges_box_distance(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw),
+               _edges_box_distance(bx, by, byaw, bhl, bhw, ax, ay, ayaw, ahl, ahw))
+
+
 @njit(cache=True, error_model="numpy")
 def boxes_distance(ax, ay, ayaw, ahl, ahw, bx, by, byaw, bhl, bhw):
-    """Distance between oriented boxes A and B (0 when they overlap), elementwise over 1-D arrays: the smaller of
-    A's edges against box B and B's edges against box A (corners as :func:`pipeline.pdm.geometry.box_corners`)."""
+    """:func:`_box_distance` elementwise over 1-D arrays."""
     out = np.empty(ax.shape[0])
-    kx = np.empty(4)
-    ky = np.empty(4)
     for i in range(ax.shape[0]):
-        d = np.inf
-        for side in range(2):
-            if side == 0:
-                cx, cy, yaw, hl, hw = ax[i], ay[i], ayaw[i], ahl[i], ahw[i]
-                ox, oy, oyaw, ohl, ohw = bx[i], by[i], byaw[i], bhl[i], bhw[i]
-            else:
-                cx, cy, yaw, hl, hw = bx[i], by[i], byaw[i], bhl[i], bhw[i]
-                ox, oy, oyaw, ohl, ohw = ax[i], ay[i], ayaw[i], ahl[i], ahw[i]
-            c = math.cos(yaw)
-            s = math.sin(yaw)
-            for corner in range(4):  # FL, RL, RR, FR: x + lon cos - lat sin, y + lon sin + lat cos
-                lon = hl if corner == 0 or corner == 3 else -hl
-                lat = hw if corner <= 1 else -hw
-                kx[corner] = cx + lon * c - lat * s
-                ky[corner] = cy + lon * s + lat * c
-            for e in range(4):
-                n = (e + 1) % 4
-                d = min(d, _segment_box_distance(kx[e], ky[e], kx[n], ky[n], ox, oy, oyaw, ohl, ohw))
-        out[i] = d
+        out[i] = _box_distance(ax[i], ay[i], ayaw[i], ahl[i], ahw[i], bx[i], by[i], byaw[i], bhl[i], bhw[i])
     return out
 
 
@@ -790,7 +794,230 @@ def _segment_d2(qx, qy, ax, ay, sx, sy, len2) -> float:
     return dx * dx + dy * dy
 
 
+# ------------------------------------------------------------------------------------------------ PDM-Closed
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _strictly_inside(x, y, rx, ry) -> bool:
+    """:func:`pipeline.geometry.points_in_polygon` of one point and one open ring: non-zero winding number, False on
+    the boundary (same orientation expression)."""
+    n = rx.shape[0]
+    wn = 0
+    for e in range(n):
+        ax, ay = rx[e], ry[e]
+        bx, by = rx[(e + 1) % n], ry[(e + 1) % n]
+        s = (bx - ax) * (y - ay) - (by - ay) * (x - ax)
+        if s == 0 and min(ax, bx) <= x <= max(ax, bx) and min(ay, by) <= y <= max(ay, by):
+            return False
+        if ay <= y and by > y and s > 0:
+            wn += 1
+        elif ay > y and by <= y and s < 0:
+            wn -= 1
+    return wn != 0
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _path_pose_raw(q, base, n, length, progress, states, out, r, heading_sin, heading_cos) -> None:
+    """``pipeline.pdm.reference._lerp`` before its heading wrap: row ``r`` of ``out`` = the path (``n`` points from
+    ``base`` in the flat ``progress``/``states``) at progress ``q`` clipped to [1e-5, length], SciPy ``interp1d``'s
+    arithmetic; the heading's sine and cosine go to ``heading_sin/cos`` (numpy wraps it with ``arctan2``)."""
+    if q != q:
+        hi = n - 1
+    else:
+        q = min(max(q, 1e-5), length)
+        lo_i, hi_i = 0, n
+        while lo_i < hi_i:  # searchsorted(progress, q), side left
+            mid = (lo_i + hi_i) >> 1
+            if progress[base + mid] < q:
+                lo_i = mid + 1
+            else:
+                hi_i = mid
+        hi = min(max(lo_i, 1), n - 1)
+    hi += base
+    lo = hi - 1
+    dp = progress[hi] - progress[lo]
+    for c in range(3):
+        out[r, c] = (states[hi, c] - states[lo, c]) / dp * (q - progress[lo]) + states[lo, c]
+    heading_sin[r] = math.sin(out[r, 2])
+    heading_cos[r] = math.cos(out[r, 2])
+
+
+@njit(cache=True, inline="always", error_model="numpy")
+def _path_pose_finish(out, r, heading) -> None:
+    """The rest of ``_lerp``: the wrapped heading, then NaN (a zero-length segment) -> 0 in every column."""
+    out[r, 2] = heading
+    for c in range(3):
+        if out[r, c] != out[r, c]:
+            out[r, c] = 0.0
+
+
+@njit(cache=True, error_model="numpy")
+def corridor_hits(cx, cy, ignored, yaw, hl, hw, reach, corridor, half_w):
+    """PDM-Closed's driving-corridor members: the (step, object) pairs, step-major then object order, whose box
+    comes within ``half_w`` of a segment of the ``corridor`` line (K, 2); ``cx``/``cy`` (T, N) the forecast centres,
+    ``reach`` (N,) circumradius + ``half_w``. Pairs beyond the corridor's bounding box by ``reach``, and segments
+    whose bounding box is, are not measured (they cannot be that close)."""
+    n_steps, n_obj = cx.shape
+    lo_x, lo_y = corridor[:, 0].min(), corridor[:, 1].min()
+    hi_x, hi_y = corridor[:, 0].max(), corridor[:, 1].max()
+    out_t = np.empty(n_steps * n_obj, np.int64)
+    out_n = np.empty(n_steps * n_obj, np.int64)
+    k = 0
+    for t in range(n_steps):
+        for n in range(n_obj):
+            x, y, r = cx[t, n], cy[t, n], reach[n]
+            if ignored[n] or not (x + r >= lo_x and y + r >= lo_y and x - r <= hi_x and y - r <= hi_y):
+                continue
+            for j in range(corridor.shape[0] - 1):
+                ax, ay, bx, by = corridor[j, 0], corridor[j, 1], corridor[j + 1, 0], corridor[j + 1, 1]
+                if (min(ax, bx) <= x + r and max(ax, bx) >= x - r and min(ay, by) <= y + r
+                        and max(ay, by) >= y - r
+                        and _segment_box_distance(ax, ay, bx, by, x, y, yaw[n], hl[n], hw[n]) <= half_w):
+                    out_t[k], out_n[k] = t, n
+                    k += 1
+                    break
+    return out_t[:k], out_n[:k]
+
+
+@njit(cache=True, error_model="numpy")
+def idm_begin(t, heading, poses, prog, vel, v_target, path_of, upd_ptr, upd_prog, upd_cx, upd_cy, upd_yaw, upd_hl,
+              upd_hw, upd_speed, ring_prog, ring_ptr, ring_x, ring_y, consts, lead, ratio, rel_sin, rel_cos) -> None:
+    """First half of PDM-Closed's IDM step ``t`` for every proposal (row), in place (the arithmetic and order of
+    NAVSIM's per-proposal loop; :func:`pipeline.pdm.reference._unroll` runs the loop):
+
+    - finishes the poses of step ``t - 1`` with their wrapped ``heading`` (numpy's ``arctan2``, computed between);
+    - at a leading-object update step (``t`` a multiple of the interval), the nearest object or red light ahead of
+      each proposal: ``lead`` columns 3.. (ahead?, its progress ``prog + distance``, its speed) and the sine and
+      cosine of its yaw relative to the ego (``rel_sin/cos``; numpy's ``arctan2`` wraps it before
+      :func:`idm_advance`);
+    - ``ratio`` = v / v_target (numpy raises it to the IDM exponent).
+
+    Tables of update step ``u`` (steps ``every, 2 every, ..``): the union of the paths' corridor objects
+    ``upd_ptr[u]:upd_ptr[u + 1]`` (observation order) with their forecast centre, yaw, half sizes and speed;
+    ``upd_prog`` holds, from ``n_paths * upd_ptr[u]`` on, an (n_paths, nu) table of their centroid progress on each
+    path (NaN: not in that path's corridor). Red lights: ``ring_prog`` (n_paths, R), polygons ``ring_ptr`` into
+    ``ring_x/y``. ``consts``: a_max, b_max, min gap, headway, exponent, dt, rear axle to centre, ego half length,
+    ego half width, update interval."""
+    rac, hl_e, hw_e, every = consts[6], consts[7], consts[8], int(consts[9])
+    m = prog.shape[0]
+    for r in range(m):
+        _path_pose_finish(poses[:, t - 1], r, heading[r])
+        ratio[r] = vel[r, t - 1] / v_target[r]
+    if t % every != 0:  # the steps between updates keep the previous lead
+        return
+    u = t // every - 1
+    o0, nu = upd_ptr[u], upd_ptr[u + 1] - upd_ptr[u]
+    n_paths, n_rings = ring_prog.shape[0], ring_ptr.shape[0] - 1
+    h_e = math.hypot(hl_e, hw_e)
+    d_ring = np.empty(n_rings)
+    for r in range(m):
+        p = path_of[r]
+        cur = prog[r, t - 1]
+        ex, ey, eyaw = poses[r, t - 1, 0], poses[r, t - 1, 1], poses[r, t - 1, 2]
+        cx, cy = ex + rac * math.cos(eyaw), ey + rac * math.sin(eyaw)
+        # red lights: 0 with the ego centre inside, else the ring edges' distance to the ego box
+        ring_d = np.inf
+        for c in range(n_rings):
+            rx, ry = ring_x[ring_ptr[c]:ring_ptr[c + 1]], ring_y[ring_ptr[c]:ring_ptr[c + 1]]
+            if _strictly_inside(cx, cy, rx, ry):
+                d_ring[c] = 0.0
+            else:
+                d = np.inf
+                k = rx.shape[0]
+                for e in range(k):
+                    d = min(d, _segment_box_distance(rx[e], ry[e], rx[(e + 1) % k], ry[(e + 1) % k], cx, cy, eyaw,
+                                                     hl_e, hw_e))
+                d_ring[c] = d
+            if ring_prog[p, c] > cur:
+                ring_d = min(ring_d, d_ring[c])
+        # objects: exact box distances only where an object could be the nearest (the centre distance bounds it from
+        # above, minus both circumradii from below; 1e-6 m slack for rounding)
+        tab = n_paths * o0 + p * nu
+        ub = ring_d
+        for j in range(nu):
+            if upd_prog[tab + j] > cur:
+                ub = min(ub, math.hypot(cx - upd_cx[o0 + j], cy - upd_cy[o0 + j]))
+        # argmin over [objects, red lights] of the distance where ahead, first on ties
+        best, k_best, ahead = np.inf, 0, False
+        for j in range(nu):
+            o = o0 + j
+            if upd_prog[tab + j] > cur:
+                ahead = True
+                dc = math.hypot(cx - upd_cx[o], cy - upd_cy[o])
+                if dc - math.hypot(upd_hl[o], upd_hw[o]) - h_e <= ub + 1e-6:
+                    d = _box_distance(cx, cy, eyaw, hl_e, hw_e, upd_cx[o], upd_cy[o], upd_yaw[o], upd_hl[o],
+                                      upd_hw[o])
+                    if d < best:
+                        best, k_best = d, j
+        for c in range(n_rings):
+            if ring_prog[p, c] > cur:
+                ahead = True
+                if d_ring[c] < best:
+                    best, k_best = d_ring[c], nu + c
+        if best == np.inf and nu == 0:  # np.argmin of an all-inf row: column 0, unmasked
+            best = d_ring[0]
+        # agents only move; static objects and red lights stand still
+        speed, yaw = (upd_speed[o0 + k_best], upd_yaw[o0 + k_best]) if k_best < nu else (0.0, 0.0)
+        lead[r, 3], lead[r, 4], lead[r, 5] = 1.0 if ahead else 0.0, cur + best, speed
+        rel = yaw - eyaw
+        rel_sin[r] = math.sin(rel)
+        rel_cos[r] = math.cos(rel)
+
+
+@njit(cache=True, error_model="numpy")
+def idm_advance(t, update, rel_wrapped, ratio_pow, poses, prog, vel, path_of, path_base, path_n, path_length,
+                progress, states, free, consts, lead, heading_sin, heading_cos) -> None:
+    """Second half of PDM-Closed's IDM step ``t`` (after :func:`idm_begin`): at an update step the new lead (the
+    object found ahead moving at its speed projected on the ego heading, ``cos(rel_wrapped)``; nothing ahead:
+    ``free``), then the IDM acceleration with ``ratio_pow`` = (v / v_target) ** exponent, clipped to
+    [-b_max, a_max]; progress, speed and the path pose at the new progress (its heading's sine and cosine in
+    ``heading_sin/cos``, wrapped by numpy's ``arctan2`` and stored by the next :func:`idm_begin`). ``lead`` (M, 6):
+    the current lead (progress, velocity, rear length), then what :func:`idm_begin` found."""
+    a, b, g0, hw, dt = consts[0], consts[1], consts[2], consts[3], consts[5]
+    denom = 2 * math.sqrt(a * b)
+    for r in range(prog.shape[0]):
+        if update:
+            if lead[r, 3] != 0.0:
+                lead[r, 0] = lead[r, 4]
+                lead[r, 1] = lead[r, 5] * math.cos(rel_wrapped[r]) if lead[r, 5] > 0 else 0.0
+                lead[r, 2] = 0.0
+            else:
+                lead[r, 0], lead[r, 1], lead[r, 2] = free[r, 0], free[r, 1], free[r, 2]
+        x, v = prog[r, t - 1], vel[r, t - 1]
+        s_star = g0 + v * hw + (v * (v - lead[r, 1])) / denom
+        gap = lead[r, 0] - x - lead[r, 2]
+        s_alpha = gap if (gap > g0 or gap != gap) else g0  # np.maximum: NaN propagates
+        q = s_star / s_alpha
+        v_dot = a * (1 - ratio_pow[r] - q * q)
+        if v_dot < -b:
+            v_dot = -b
+        elif v_dot > a:
+            v_dot = a
+        prog[r, t] = x + dt * v
+        vel[r, t] = v + dt * v_dot
+        p = path_of[r]
+        _path_pose_raw(prog[r, t], path_base[p], path_n[p], path_length[r], progress, states, poses[:, t], r,
+                       heading_sin, heading_cos)
+
+
+@njit(cache=True, error_model="numpy")
+def path_poses_raw(q, path_of, path_base, path_n, path_length, progress, states, out, heading_sin, heading_cos):
+    """:func:`_path_pose_raw` for every row (the unroll's first poses)."""
+    for r in range(q.shape[0]):
+        p = path_of[r]
+        _path_pose_raw(q[r], path_base[p], path_n[p], path_length[r], progress, states, out, r, heading_sin,
+                       heading_cos)
+
+
+@njit(cache=True, error_model="numpy")
+def path_poses_finish(out, heading):
+    """:func:`_path_pose_finish` for every row (the unroll's last poses)."""
+    for r in range(out.shape[0]):
+        _path_pose_finish(out, r, heading[r])
+
+
 __all__ = ["wrap", "wrap_angles", "tracker_step", "yaw_rates", "box_precheck", "precheck_pairs", "window_pairs",
            "morton_codes", "contact_entries", "box_corner_points", "segments_box_distance", "boxes_distance",
            "contains_pairs", "slab_index", "polygon_meets_aabb", "partial_keys", "grid_cells", "unknown_cells",
-           "classify_cells", "grid_in_any", "chunk_circles", "polyline_nearest"]
+           "classify_cells", "grid_in_any", "chunk_circles", "polyline_nearest", "corridor_hits", "idm_begin",
+           "idm_advance", "path_poses_raw", "path_poses_finish"]

@@ -38,18 +38,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from pipeline.geometry import points_in_polygon
 from pipeline.pdm.collision import STOPPED_SPEED_MPS, AgentTracks
 from pipeline.pdm.evaluate import aggregate, evaluate_states
 from pipeline.pdm.geometry import (
     box_corners,
-    boxes_distance,
     boxes_intersect_polygon,
     ego_footprint,
     polygon_polyline_distance,
-    segments_box_distance,
     within_polygon,
 )
+from pipeline.pdm.kernels import corridor_hits, idm_advance, idm_begin, path_poses_finish, path_poses_raw
 from pipeline.pdm.metrics import Polyline
 from pipeline.pdm.simulate import SIM_DT_S, SIM_STEPS, simulate
 from pipeline.types import AGENT_TYPES
@@ -241,8 +239,9 @@ class _PathPlan:
     s_init: float
     rings: list[int]  # red lights meeting the corridor (they do not move: tested once)
     ring_prog: np.ndarray
-    members: dict[int, np.ndarray]  # update step -> objects meeting the corridor (observation order)
-    member_prog: dict[int, np.ndarray]
+    member_step: np.ndarray  # (P,) update-step index (of every leading_agent_update steps), ascending
+    member_obj: np.ndarray  # (P,) the object meeting the corridor then (observation order within a step)
+    member_prog: np.ndarray  # (P,) the progress of its centroid on the path
 
 
 def _path_plan(path: _Path, objs: _Objects, ego, params: ReferencePlannerParams, corridor_len_m: float) -> _PathPlan:
@@ -255,102 +254,77 @@ def _path_plan(path: _Path, objs: _Objects, ego, params: ReferencePlannerParams,
     ring_prog = path.project(ring_c) if rings else np.zeros(0)
     # every update step's corridor objects and their progress, found in one batch (the forecast is known upfront)
     steps = np.arange(params.leading_agent_update, SIM_STEPS + 1, params.leading_agent_update)
-    members, member_prog = _corridor_members(objs, steps, corridor, half_w, params, path)
-    return _PathPlan(path, s_init, rings, ring_prog, members, member_prog)
+    return _PathPlan(path, s_init, rings, ring_prog, *_corridor_members(objs, steps, corridor, half_w, params, path))
 
 
 def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarray, ego,
             params: ReferencePlannerParams) -> np.ndarray:
-    """The proposals (len(plans) * len(targets), 41, 3): path-major, all paths unrolled together. Each proposal's
-    arithmetic is its own (elementwise, in the order NAVSIM's per-proposal loop does it); batching only shares the
-    numpy calls: one (proposal x object) table per update step holds every path's corridor objects, a proposal
-    seeing only its own path's (the others are never ahead)."""
+    """The proposals (len(plans) * len(targets), 41, 3): path-major, all paths unrolled together, each step by the
+    compiled :func:`pipeline.pdm.kernels.idm_begin` and :func:`~pipeline.pdm.kernels.idm_advance` with numpy's
+    ``arctan2`` and ``power`` between them; each proposal's arithmetic is its own, in the order NAVSIM's
+    per-proposal loop does it. Here: the tables they read. Per leading-object update step, the union of the paths'
+    corridor objects (observation order) with their forecast boxes and, per path, their progress (NaN where an
+    object is not in that path's corridor: a proposal sees only its own path's objects)."""
     n, n_paths = len(targets), len(plans)
     m = n * n_paths
     path_of = np.repeat(np.arange(n_paths), n)
-    paths = _Paths([pl.path for pl in plans], path_of)
-    v_target = np.tile(targets, n_paths)
     prog = np.zeros((m, SIM_STEPS + 1))
     vel = np.zeros((m, SIM_STEPS + 1))
     poses = np.zeros((m, SIM_STEPS + 1, 3))
     prog[:, 0] = np.array([pl.s_init for pl in plans])[path_of]
-    poses[:, 0] = paths.interpolate(prog[:, 0])
     vel[:, 0] = v0
-    lead = np.zeros((m, 3))  # the current leading object: progress, velocity, rear length (step 0: zeros)
     free = np.array([[pl.path.length, 0.0, ego.length_m / 2] for pl in plans])[path_of]  # nothing ahead
-    hl_e, hw_e = ego.length_m / 2, ego.width_m / 2
+    progress = np.concatenate([pl.path.progress for pl in plans])
+    states = np.concatenate([pl.path.states for pl in plans])
+    path_n = np.array([len(pl.path.progress) for pl in plans], np.int64)
+    path_base = np.concatenate([[0], np.cumsum(path_n)[:-1]]).astype(np.int64)
+    path_length = np.array([pl.path.length for pl in plans])[path_of]
+    # the leading-object tables, every update step's at once
+    steps = np.arange(params.leading_agent_update, SIM_STEPS + 1, params.leading_agent_update)
+    step_of = np.concatenate([pl.member_step for pl in plans]).astype(np.int64)
+    path_ix = np.concatenate([np.full(len(pl.member_step), i) for i, pl in enumerate(plans)]).astype(np.int64)
+    obj = np.concatenate([pl.member_obj for pl in plans]).astype(np.int64)
+    obj_prog = np.concatenate([pl.member_prog for pl in plans]).astype(np.float64)
+    key, inv = np.unique(step_of * max(1, objs.num) + obj, return_inverse=True)
+    u_of, union = key // max(1, objs.num), key % max(1, objs.num)
+    upd_ptr = np.searchsorted(u_of, np.arange(len(steps) + 1)).astype(np.int64)
+    nu = np.diff(upd_ptr)
+    upd_prog = np.full(n_paths * len(key), np.nan)
+    upd_prog[n_paths * upd_ptr[step_of] + path_ix * nu[step_of] + (inv - upd_ptr[step_of])] = obj_prog
+    dt = np.array([_forecast_dt(int(t), params.forecast_res) for t in steps])[u_of]
+    centers = objs.center0[union] + dt[:, None] * objs.dxy[union]
     rings = sorted({ri for pl in plans for ri in pl.rings})  # red lights meeting some path's corridor
     ring_prog = np.full((n_paths, len(rings)), np.nan)  # NaN: not on that path (never ahead)
     for i, pl in enumerate(plans):
         ring_prog[i, np.searchsorted(rings, pl.rings)] = pl.ring_prog
-    a, b, g0, hw = params.accel_max_mps2, params.decel_max_mps2, params.min_gap_m, params.headway_s
-    rows = np.arange(m)
-    for t in range(1, SIM_STEPS + 1):
-        if t % params.leading_agent_update == 0:  # the steps between updates keep the previous lead
-            union = np.unique(np.concatenate([pl.members[t] for pl in plans]))
-            nu = union.size
-            if nu + len(rings) == 0:
-                lead = free
-            else:
-                ego_poses = poses[:, t - 1]
-                ego_c = ego_poses[:, :2] + ego.rear_axle_to_center_m * np.stack(
-                    [np.cos(ego_poses[:, 2]), np.sin(ego_poses[:, 2])], -1)
-                d = np.empty((m, nu + len(rings)))  # columns: objects (observation order), then red lights
-                obj_prog = np.full((n_paths, nu + len(rings)), np.nan)
-                obj_prog[:, nu:] = ring_prog
-                for i, pl in enumerate(plans):
-                    obj_prog[i, np.searchsorted(union, pl.members[t])] = pl.member_prog[t]
-                for c, ri in enumerate(rings):  # 0 with the ego centre inside, else the ring edges' distance
-                    ring = objs.red_rings[ri]
-                    d_edges = segments_box_distance(ring[None], np.roll(ring, -1, axis=0)[None], ego_c[:, None],
-                                                    ego_poses[:, None, 2], hl_e, hw_e).min(1)
-                    d[:, nu + c] = np.where(points_in_polygon(ego_c, ring), 0.0, d_edges)
-                # per proposal: the nearest object whose centroid is ahead of its last progress (first on ties)
-                cur = prog[:, t - 1]
-                with np.errstate(invalid="ignore"):
-                    ahead = obj_prog[path_of] > cur[:, None]
-                if nu:
-                    ring_d = np.where(ahead[:, nu:], d[:, nu:], np.inf).min(1, initial=np.inf)
-                    d[:, :nu] = _nearest_box_distances(ego_c, ego_poses[:, 2], hl_e, hw_e, objs, union,
-                                                       objs.centers_at(t, params.forecast_res)[union], ahead[:, :nu],
-                                                       ring_d)
-                speeds = np.concatenate([objs.speed[union], np.zeros(len(rings))])
-                yaws = np.concatenate([objs.yaw[union], np.zeros(len(rings))])
-                k = np.argmin(np.where(ahead, d, np.inf), axis=1)
-                any_ahead = ahead.any(axis=1)
-                rel = yaws[k] - ego_poses[:, 2]
-                moving = speeds[k] > 0  # agents only; static objects and red lights stand still
-                v_lead = np.where(moving, speeds[k] * np.cos(np.arctan2(np.sin(rel), np.cos(rel))), 0.0)
-                lead = np.where(any_ahead[:, None], np.stack([cur + d[rows, k], v_lead, np.zeros(m)], -1), free)
-        x, v = prog[:, t - 1], vel[:, t - 1]
-        x_lead, v_lead, l_rear = lead[:, 0], lead[:, 1], lead[:, 2]
-        s_star = g0 + v * hw + (v * (v - v_lead)) / (2 * np.sqrt(a * b))
-        s_alpha = np.maximum(x_lead - x - l_rear, g0)
+    ring_xy = [np.asarray(objs.red_rings[ri], np.float64) for ri in rings]
+    ring_ptr = np.cumsum([0] + [len(r) for r in ring_xy]).astype(np.int64)
+    ring_flat = np.concatenate(ring_xy) if ring_xy else np.zeros((0, 2))
+    consts = np.array([params.accel_max_mps2, params.decel_max_mps2, params.min_gap_m, params.headway_s,
+                       params.accel_exponent, SIM_DT_S, ego.rear_axle_to_center_m, ego.length_m / 2, ego.width_m / 2,
+                       params.leading_agent_update], np.float64)
+    upd = (upd_ptr, upd_prog, np.ascontiguousarray(centers[:, 0]), np.ascontiguousarray(centers[:, 1]),
+           objs.yaw[union].astype(np.float64), objs.half_length[union].astype(np.float64),
+           objs.half_width[union].astype(np.float64), objs.speed[union].astype(np.float64), ring_prog, ring_ptr,
+           np.ascontiguousarray(ring_flat[:, 0]), np.ascontiguousarray(ring_flat[:, 1]))
+    path = (path_of, path_base, path_n, path_length, progress, states)
+    v_target = np.tile(targets, n_paths).astype(np.float64)
+    lead = np.zeros((m, 6))  # the current lead (progress, velocity, rear length; step 0: zeros), then the found one
+    ratio, rel_sin, rel_cos, sin_h, cos_h = (np.empty(m) for _ in range(5))
+    rel = np.empty(m)
+    path_poses_raw(prog[:, 0], *path, poses[:, 0], sin_h, cos_h)
+    heading = np.arctan2(sin_h, cos_h)
+    for t in range(1, SIM_STEPS + 1):  # numpy's arctan2 and power between the compiled halves of each step
+        idm_begin(t, heading, poses, prog, vel, v_target, path_of, *upd, consts, lead, ratio, rel_sin, rel_cos)
+        update = t % params.leading_agent_update == 0
+        if update:
+            np.arctan2(rel_sin, rel_cos, out=rel)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            v_dot = a * (1 - (v / v_target) ** params.accel_exponent - (s_star / s_alpha) ** 2)
-        v_dot = np.clip(v_dot, -b, a)
-        prog[:, t] = x + SIM_DT_S * v
-        vel[:, t] = v + SIM_DT_S * v_dot
-        poses[:, t] = paths.interpolate(prog[:, t])
+            ratio_pow = ratio ** params.accel_exponent
+        idm_advance(t, update, rel, ratio_pow, poses, prog, vel, *path, free, consts, lead, sin_h, cos_h)
+        heading = np.arctan2(sin_h, cos_h)
+    path_poses_finish(poses[:, SIM_STEPS], heading)
     return poses
-
-
-def _nearest_box_distances(ego_c: np.ndarray, ego_yaw: np.ndarray, hl_e: float, hw_e: float, objs: _Objects,
-                           union: np.ndarray, centers: np.ndarray, ahead: np.ndarray, bound: np.ndarray) -> np.ndarray:
-    """(M, U) exact ego-box to object-box distances where an object ahead could be a proposal's nearest, inf
-    elsewhere: the centre distance bounds a box distance from above, minus both circumradii from below, so only
-    objects whose lower bound reaches the row's smallest upper bound (or ``bound``, the red lights' distance) are
-    measured; the others are certainly farther than the nearest one (1e-6 m slack for rounding)."""
-    dc = np.hypot(ego_c[:, None, 0] - centers[None, :, 0], ego_c[:, None, 1] - centers[None, :, 1])  # (M, U)
-    ub = np.minimum(np.where(ahead, dc, np.inf).min(1), bound)
-    lb = dc - np.hypot(objs.half_length[union], objs.half_width[union])[None] - np.hypot(hl_e, hw_e)
-    r, c = np.nonzero(ahead & (lb <= ub[:, None] + 1e-6))
-    out = np.full(dc.shape, np.inf)
-    if r.size:
-        u = union[c]
-        out[r, c] = boxes_distance(ego_c[r], ego_yaw[r], hl_e, hw_e, centers[c], objs.yaw[u], objs.half_length[u],
-                                   objs.half_width[u])
-    return out
 
 
 def _centroid(ring: np.ndarray) -> np.ndarray:
@@ -365,42 +339,19 @@ def _centroid(ring: np.ndarray) -> np.ndarray:
 
 
 def _corridor_members(objs: _Objects, steps: np.ndarray, corridor: np.ndarray, half_w: float,
-                      params: ReferencePlannerParams, path: _Path
-                      ) -> tuple[dict[int, np.ndarray], dict[int, np.ndarray]]:
-    """Per update step: the non-ignored objects (observation order) that meet the corridor (distance to the corridor
-    line <= half the ego width) and the progress of their centroids on the path."""
-    members = {int(t): np.zeros(0, np.int64) for t in steps}
-    progress = {int(t): np.zeros(0) for t in steps}
+                      params: ReferencePlannerParams, path: _Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per update step (index into ``steps``): the non-ignored objects (observation order) that meet the corridor
+    (distance to the corridor line <= half the ego width) and the progress of their centroids on the path."""
     if not objs.num:
-        return members, progress
+        return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
     dt = np.array([_forecast_dt(t, params.forecast_res) for t in steps])
     centers = objs.center0[None] + dt[:, None, None] * objs.dxy[None]  # (T, N, 2)
     reach = np.hypot(objs.half_length, objs.half_width) + half_w
-    lo, hi = corridor.min(0), corridor.max(0)
-    ok = (~objs.ignored[:objs.num])[None] & np.all(centers + reach[None, :, None] >= lo, -1) \
-        & np.all(centers - reach[None, :, None] <= hi, -1)
-    pt, pn = np.nonzero(ok)  # (step, object) pairs, steps ascending then objects ascending
-    if not pt.size:
-        return members, progress
-    # only the corridor segments whose bounding box comes within reach of a pair's centre
-    a, b = corridor[:-1], corridor[1:]
-    seg_lo, seg_hi = np.minimum(a, b), np.maximum(a, b)
-    c, r = centers[pt, pn], reach[pn, None]
-    near = ((seg_lo[None, :, 0] <= c[:, None, 0] + r) & (seg_hi[None, :, 0] >= c[:, None, 0] - r)
-            & (seg_lo[None, :, 1] <= c[:, None, 1] + r) & (seg_hi[None, :, 1] >= c[:, None, 1] - r))
-    i, j = np.nonzero(near)
-    hit = np.zeros(pt.size, bool)
-    if i.size:
-        k = pn[i]
-        d = segments_box_distance(a[j], b[j], c[i], objs.yaw[k], objs.half_length[k], objs.half_width[k])
-        hit[np.unique(i[d <= half_w])] = True
-    pt, pn = pt[hit], pn[hit]
-    prog = path.project(centers[pt, pn]) if pt.size else np.zeros(0)
-    for n_t, t in enumerate(steps):
-        sel = pt == n_t
-        members[int(t)] = pn[sel]
-        progress[int(t)] = prog[sel]
-    return members, progress
+    pt, pn = corridor_hits(np.ascontiguousarray(centers[..., 0]), np.ascontiguousarray(centers[..., 1]),
+                           objs.ignored[:objs.num], objs.yaw.astype(np.float64), objs.half_length.astype(np.float64),
+                           objs.half_width.astype(np.float64), reach.astype(np.float64),
+                           np.ascontiguousarray(corridor, np.float64), float(half_w))
+    return pt, pn, (path.project(centers[pt, pn]) if pt.size else np.zeros(0))
 
 
 def forecast_tracks(objs: _Objects, n_frames: int, params: ReferencePlannerParams) -> AgentTracks:
