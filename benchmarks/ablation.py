@@ -86,7 +86,13 @@ SCORER: dict[str, dict[str, Any]] = {
     "ego_add": {"model.scorer_ego": "add", "model.scorer_imitation": False},
     "imitation": {"model.scorer_ego": "token", "model.scorer_imitation": True},
 }
-VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SCORER | SWEEP
+# Checkpoint selection by the paper's rule: identical training to DA-WAM (plan_prior_weight only changes how
+# validation plans), but the validation-best checkpoint is the one argmax ŝ plans best with, so each rule is judged
+# on the checkpoint it would pick itself.
+SELECTION: dict[str, dict[str, Any]] = {
+    "paper_rule": {"model.plan_prior_weight": 0.0},
+}
+VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SCORER | SELECTION | SWEEP
 LABELS = {
     "no_future": "no future", "shared_global": "shared global future", "current_latent": "current latent",
     "action_conditioned_no_hn": "action-conditioned, no hard negatives",
@@ -99,6 +105,7 @@ LABELS = {
     "smooth05_egonoise1": "DA-WAM + target smoothing 0.05 + ego noise 1",
     "scorer_plain": "DA-WAM, plain scorer (no ego token on its queries, no imitation head)",
     "ego_add": "DA-WAM, scorer with the ego token only", "imitation": "DA-WAM, scorer with the imitation head only",
+    "paper_rule": "DA-WAM, checkpoint selected with argmax ŝ",
 }
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
@@ -427,10 +434,11 @@ def main(argv: list[str] | None = None) -> None:
     a = {"demo_dir": str(d), "out": str(out), "vocab": vocab, "steps": args.steps,
          "val_every": args.val_every or max(1, args.steps // 4), "threads": args.threads,
          "prior_weight": args.prior_weight, "av2_shards": str(av2_shards) if av2_shards else ""}
-    # Table 3 first, then the regulariser runs, then the candidate sweep, each seed-major: an interrupted sweep
+    # Table 3 first, then the regulariser, scorer and selection runs, then the candidate sweep, each seed-major: an interrupted sweep
     # leaves the variants of a group with about the same number of seeds
     seeds = range(args.seed_start, args.seed_start + args.seeds)
-    units = [(v, s) for group in (TABLE3, REGULARISED, SWEEP) for s in seeds for v in variants if v in group]
+    units = [(v, s) for group in (TABLE3, REGULARISED, SCORER, SELECTION, SWEEP) for s in seeds for v in variants
+             if v in group]
     jobs = args.jobs or default_jobs(args.threads)
     print(f"ablation: {len(units)} runs ({len(variants)} variants × {args.seeds} seeds), {jobs} parallel, "
           f"{args.threads} thread(s) each -> {out}", flush=True)
