@@ -177,6 +177,78 @@ def test_batch_split_does_not_change_labels() -> None:
 # ------------------------------------------------------------------------------------------------ fixture builder
 
 
+PLANNER_FROZEN = FIXTURES / "pdm_closed_random.json"
+
+
+def _planner_case(rng: np.random.Generator):
+    """A random PDM-Closed input: a wavy centerline (sometimes with a repeated point), up to 24 objects of every
+    type around it, moving or not, up to 3 red-light polygons near the path (sometimes one holding the ego), and a
+    speed limit that may be missing or 0, with a random starting speed."""
+    import types
+
+    from pipeline.pdm.context import PACIFICA
+    from pipeline.pdm.reference import PlannerInputs
+
+    length = rng.uniform(20, 120)
+    n_pts = rng.integers(3, 80)
+    s = np.sort(rng.uniform(-10, length, n_pts))
+    curvature = rng.normal(0, 0.02)
+    x, y = s * np.cos(curvature * s), s * np.sin(curvature * s) + rng.normal(0, 0.5)
+    if rng.random() < 0.1:
+        i = rng.integers(0, n_pts - 1)
+        x[i + 1], y[i + 1] = x[i], y[i]
+    centerline = np.column_stack([x, y, np.arctan2(np.gradient(y), np.gradient(x))])
+    k = rng.integers(0, 25)
+    kinds = rng.choice(["vehicle", "pedestrian", "bicycle", "static_object", "barrier"], k)
+    xy = np.column_stack([rng.uniform(-5, length, k), rng.normal(0, 3, k)])
+    yaw = rng.uniform(-np.pi, np.pi, k)
+    speed = rng.uniform(0, 12, k) * (rng.random(k) < 0.7)
+    vxy = np.column_stack([np.cos(yaw + rng.normal(0, 0.3, k)) * speed, np.sin(yaw) * speed])
+    rings = []
+    for _ in range(rng.integers(0, 3) if rng.random() < 0.4 else 0):
+        cx, cy, r = rng.uniform(0, length), rng.normal(0, 2), rng.uniform(1, 4)
+        a = np.sort(rng.uniform(0, 2 * np.pi, rng.integers(3, 8)))
+        rings.append(np.column_stack([cx + r * np.cos(a), cy + r * np.sin(a)]))
+    if rng.random() < 0.1:
+        rings.append(np.array([[-3, -3], [6, -3], [6, 3], [-3, 3.0]]))
+    limit = None if rng.random() < 0.2 else float(
+        rng.choice([0.0, 5.0, 13.4, 22.0]) if rng.random() < 0.1 else rng.uniform(5, 25))
+    inp = PlannerInputs(centerline=centerline, speed_limit_mps=limit, object_xy=xy, object_yaw=yaw,
+                        object_length=rng.uniform(0.5, 6, k), object_width=rng.uniform(0.5, 2.5, k), object_vxy=vxy,
+                        object_type=kinds, red_light_rings=tuple(rings))
+    v0 = rng.uniform(0, 20) * (rng.random() > 0.1)
+    ctx = types.SimpleNamespace(ego=PACIFICA, init_state=np.array([0, 0, 0, v0, 0, 0, 0, 0.0]))
+    return ctx, inp
+
+
+def planner_hashes(n: int = 400, seed: int = 7) -> list[str]:
+    """sha256 of PDM-Closed's 15 proposals (float64 bytes) for ``n`` random inputs (:func:`_planner_case`)."""
+    import hashlib
+
+    from pipeline.pdm.reference import proposal_poses
+
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        ctx, inp = _planner_case(rng)
+        poses = np.ascontiguousarray(proposal_poses(ctx, inp)[0], np.float64)
+        out.append(hashlib.sha256(poses.tobytes()).hexdigest()[:24])
+    return out
+
+
+@pytest.mark.skipif(not PLANNER_FROZEN.exists(), reason=f"no {PLANNER_FROZEN}")
+def test_pdm_closed_proposals_bit_identical() -> None:
+    """PDM-Closed's proposals on 400 random inputs (leading objects, red lights, zero-length path segments, zero or
+    missing speed limits) hash to what the numpy implementation produced before the unroll was compiled
+    (frozen at commit af1fd14)."""
+    import json
+
+    frozen = json.loads(PLANNER_FROZEN.read_text())
+    got = planner_hashes(len(frozen["sha256"]), frozen["seed"])
+    bad = [i for i, (a, b) in enumerate(zip(got, frozen["sha256"])) if a != b]
+    assert not bad, f"{len(bad)} of {len(got)} random planner inputs changed, first: {bad[:5]}"
+
+
 def _vocabulary(k: int, rng: np.random.Generator, v0: float, dt: float) -> np.ndarray:
     """Constant-curvature / constant-acceleration trajectories at ``dt`` spacing up to 4 s, (k, 4/dt, 3)."""
     from bank.augment import constant_curvature_trajectories
