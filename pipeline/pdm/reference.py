@@ -115,11 +115,16 @@ class _Path:
         self._line = Polyline(st[:, :2])
 
     def interpolate(self, s: np.ndarray) -> np.ndarray:
-        """Poses at progress ``s``: SciPy ``interp1d(progress, states)`` on ``s`` clipped to [1e-5, length], as
-        PDMPath (see :func:`_lerp`)."""
-        q = np.clip(np.asarray(s, np.float64), 1e-5, self.length)
-        hi = np.clip(np.searchsorted(self.progress, q), 1, len(self.progress) - 1)
-        return _lerp(self.progress, self.states, q, hi)
+        """Poses (n, 3) at progress ``s`` (n,): SciPy ``interp1d(progress, states)`` on ``s`` clipped to
+        [1e-5, length], heading wrapped, NaN (a zero-length segment) -> 0, as PDMPath
+        (:func:`pipeline.pdm.kernels.path_poses_raw`, the unroll's own interpolation)."""
+        q = np.ascontiguousarray(np.atleast_1d(s), np.float64)
+        n = len(q)
+        out, sin_h, cos_h = np.empty((n, 3)), np.empty(n), np.empty(n)
+        path_poses_raw(q, np.zeros(n, np.int64), np.zeros(1, np.int64), np.array([len(self.progress)], np.int64),
+                       np.full(n, self.length), self.progress, self.states, out, sin_h, cos_h)
+        path_poses_finish(out, np.arctan2(sin_h, cos_h))
+        return out
 
     def project(self, xy: np.ndarray) -> np.ndarray:
         return self._line.project(np.atleast_2d(xy))
@@ -137,40 +142,6 @@ class _Path:
         theta = states[:, 2] + np.pi / 2
         return np.column_stack([states[:, 0] + np.cos(theta) * offset_m, states[:, 1] + np.sin(theta) * offset_m,
                                 states[:, 2]])
-
-
-def _lerp(progress: np.ndarray, states: np.ndarray, q: np.ndarray, hi: np.ndarray) -> np.ndarray:
-    """SciPy ``interp1d``'s linear arithmetic (``slope * (q - x_lo) + y_lo`` with ``hi`` its left searchsorted index,
-    >= 1), heading wrapped, NaN (zero-length segment) -> 0, as PDMPath. Written out because SciPy's call overhead
-    was a quarter of the planner's time. Elementwise, so rows of several paths concatenated (``hi`` into the
-    concatenation) give each path's own values."""
-    lo = hi - 1
-    with np.errstate(divide="ignore", invalid="ignore"):
-        slope = (states[hi] - states[lo]) / (progress[hi] - progress[lo])[..., None]
-    out = slope * (q - progress[lo])[..., None] + states[lo]
-    out[..., 2] = np.arctan2(np.sin(out[..., 2]), np.cos(out[..., 2]))
-    out[np.isnan(out)] = 0.0
-    return out
-
-
-class _Paths:
-    """Several paths interpolated in one batch: row ``i`` of a query lies on path ``path_of[i]``."""
-
-    def __init__(self, paths: list[_Path], path_of: np.ndarray):
-        self.paths = paths
-        self.rows = [np.flatnonzero(path_of == i) for i in range(len(paths))]
-        self.progress = np.concatenate([p.progress for p in paths])
-        self.states = np.concatenate([p.states for p in paths])
-        self.base = np.cumsum([0] + [len(p.progress) for p in paths])[:-1]
-        self.length = np.array([p.length for p in paths])[path_of]
-
-    def interpolate(self, s: np.ndarray) -> np.ndarray:
-        """(M,) progress, one per row -> (M, 3) poses."""
-        q = np.clip(np.asarray(s, np.float64), 1e-5, self.length)
-        hi = np.empty(q.shape, np.int64)
-        for p, r, b in zip(self.paths, self.rows, self.base):
-            hi[r] = np.clip(np.searchsorted(p.progress, q[r]), 1, len(p.progress) - 1) + b
-        return _lerp(self.progress, self.states, q, hi)
 
 
 @dataclass(frozen=True)
@@ -191,9 +162,6 @@ class _Objects:
     @property
     def num(self) -> int:
         return len(self.speed)
-
-    def centers_at(self, step: int, res: int) -> np.ndarray:
-        return self.center0 + _forecast_dt(step, res) * self.dxy
 
 
 def _forecast_dt(step: int, res: int) -> float:
