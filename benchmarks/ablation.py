@@ -16,11 +16,12 @@ evaluated on them: a held-out source no run trains on, reported separately.
 | shared_global | model.future = shared_global | Table 3 |
 | current_latent | model.future = current_latent | Table 3 |
 | action_conditioned_no_hn | hard_negatives = off | Table 3 |
-| action_conditioned (DA-WAM) | (the recipe: action-conditioned futures, hard negatives, N = 32, +ego +imi) | Table 3 |
+| action_conditioned (DA-WAM) | (the recipe: action-conditioned, hard negatives, N = 32, +ego +imi +reg) | Table 3 |
 | candidates_1, candidates_8 | model.num_candidates = 1, 8 (DA-WAM has 32) | Table 5 |
 | regularised | DA-WAM + 16 random vocabulary candidates, target smoothing 0.05, jitter 0.2, ego noise 1 | (ours) |
 | rand_cand16, rand_cand32, smooth05, jitter02, egonoise1, unsafe_w4 | DA-WAM + one regulariser alone | (ours) |
-| smooth05_egonoise1 | DA-WAM + target smoothing 0.05 + ego noise 1 | (ours) |
+| smooth05_egonoise1 | DA-WAM + target smoothing 0.05 + ego noise 1 (both in the tiny recipe now) | (ours) |
+| no_smooth_noise | DA-WAM without them (the recipe before) | (ours) |
 | scorer_plain, ego_add, imitation | the scorer without (the paper's inputs) / with only one of +ego, +imi | (ours) |
 
 Output (``OUT``, default ``DEMO_DIR/ablation``): ``runs/VARIANT/seed_S/`` (the run, and ``result.json`` with the
@@ -30,7 +31,8 @@ variant the mean ± sd over seeds of PDMS and its factors, and for each variant 
 difference with a 95 % bootstrap interval over test scenes (per scene, the variant's PDMS minus DA-WAM's of the same
 seed, averaged over the seeds both have; scenes resampled with replacement). ``--report-only`` rewrites the tables
 from the results there. "+ego": the ego token added to the scorer's action queries (``model.scorer_ego = add``);
-"+imi": the scorer's imitation head (``model.scorer_imitation``); the tiny recipe has both (docs/training.md).
+"+imi": the scorer's imitation head (``model.scorer_imitation``); "+reg": target smoothing 0.05 and ego noise 1; the
+tiny recipe has all three (docs/training.md).
 """
 
 from __future__ import annotations
@@ -77,7 +79,10 @@ REGULARISED: dict[str, dict[str, Any]] = {
     "rand_cand32": {"augment.random_candidates": 32},
     "unsafe_w4": {"loss.unsafe_score_weight": 4.0},
     # the pair of the two knobs that each raised argmax ŝ on validation without lowering the prior-weighted rule
+    # (the tiny recipe has had both since they were measured on its scorer; these rows then equal DA-WAM, and
+    # no_smooth_noise is the recipe without them)
     "smooth05_egonoise1": {"loss.target_smoothing": 0.05, "augment.ego_noise": 1.0},
+    "no_smooth_noise": {"loss.target_smoothing": 0.0, "augment.ego_noise": 0.0},
 }
 # The tiny recipe's scorer has the ego token on its action queries and an imitation head (docs/training.md): without
 # both (the scorer as the paper describes it), and each alone.
@@ -103,6 +108,7 @@ LABELS = {
     "jitter02": "DA-WAM + frame jitter 0.2", "egonoise1": "DA-WAM + ego noise 1",
     "rand_cand32": "DA-WAM + 32 random vocabulary candidates", "unsafe_w4": "DA-WAM + unsafe L_score weight 4",
     "smooth05_egonoise1": "DA-WAM + target smoothing 0.05 + ego noise 1",
+    "no_smooth_noise": "DA-WAM without target smoothing and ego noise",
     "scorer_plain": "DA-WAM, plain scorer (no ego token on its queries, no imitation head)",
     "ego_add": "DA-WAM, scorer with the ego token only", "imitation": "DA-WAM, scorer with the imitation head only",
     "paper_rule": "DA-WAM, checkpoint selected with argmax ŝ",
@@ -434,8 +440,8 @@ def main(argv: list[str] | None = None) -> None:
     a = {"demo_dir": str(d), "out": str(out), "vocab": vocab, "steps": args.steps,
          "val_every": args.val_every or max(1, args.steps // 4), "threads": args.threads,
          "prior_weight": args.prior_weight, "av2_shards": str(av2_shards) if av2_shards else ""}
-    # Table 3 first, then the regulariser, scorer and selection runs, then the candidate sweep, each seed-major: an interrupted sweep
-    # leaves the variants of a group with about the same number of seeds
+    # Table 3 first, then the regulariser, scorer and selection runs, then the candidate sweep, each seed-major: an
+    # interrupted sweep leaves the variants of a group with about the same number of seeds
     seeds = range(args.seed_start, args.seed_start + args.seeds)
     units = [(v, s) for group in (TABLE3, REGULARISED, SCORER, SELECTION, SWEEP) for s in seeds for v in variants
              if v in group]
