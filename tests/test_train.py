@@ -95,12 +95,14 @@ def test_eval_and_plan_cli(data_dir, tmp_path, capsys):
     table = json.loads((tmp_path / "ev" / "table.json").read_text())
     assert table["num_scenes"] == 4
     assert (tmp_path / "ev" / "per_scene.csv").read_text().count("\n") == 5
-    # both selection rules on the same model, each its own row; the model's own rule (w = 0 here) is argmax_s
+    # both selection rules on the same model, each its own row; the model's own rule (the tiny recipe's w = 1) is the
+    # dawam row of a plain eval
+    assert _cfg(data_dir, run).model.plan_prior_weight == 1.0
     assert dawam_main(["eval", "--run", str(run), "--split", "val", "--out", str(tmp_path / "ev2"),
                        "--prior-weights", "0,1"]) == 0
     rows = json.loads((tmp_path / "ev2" / "table.json").read_text())["table"]
     assert {"argmax_s", "prior_w1"} <= set(rows) and "dawam" not in rows
-    assert rows["argmax_s"] == table["table"]["dawam"]
+    assert rows["prior_w1"] == table["table"]["dawam"]
     capsys.readouterr()
     assert dawam_main(["eval", "--run", str(run), "--prior-weights", "x"]) == 2
     assert "--prior-weights 'x': expected comma-separated finite weights" in capsys.readouterr().err
