@@ -7,6 +7,7 @@ is reported as a failure for that unit only; the others proceed.
 from __future__ import annotations
 
 import os
+import sys
 import traceback
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
@@ -39,11 +40,28 @@ def _run_one(fn: Callable[[T], R], index: int, item: T) -> UnitResult[R]:
         return UnitResult(index=index, ok=False, error=f"{type(e).__name__}: {e}", trace=traceback.format_exc())
 
 
-def _die_with_parent(parent_pid: int) -> None:
+def _exit_now() -> None:
+    """A pool worker's last exit handler (registered first, so it runs after those of the libraries it imported):
+    flush stdio and leave without tearing the interpreter down, which costs 0.3-0.4 s of wall time per worker once
+    torch and the compiled kernels are loaded, paid at the end of every parallel stage. Workers hold no open output
+    (units write atomically and close their files); a worker that dies before its results are in is still reported
+    by the pool whatever its exit code."""
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (AttributeError, OSError, ValueError):
+            pass
+    os._exit(0)
+
+
+def _worker_init(parent_pid: int) -> None:
     """Pool-worker initializer: ask Linux to SIGKILL this worker when its parent dies (``prctl(PR_SET_PDEATHSIG)``),
-    so a killed ``dawam-pipeline`` never leaves ``--workers`` processes running; elsewhere a watcher thread exits the
-    worker once the parent is gone."""
+    so a killed ``dawam-pipeline`` never leaves ``--workers`` processes running (elsewhere a watcher thread exits
+    the worker once the parent is gone), and make the worker's normal exit immediate (:func:`_exit_now`)."""
+    import atexit
     import signal
+
+    atexit.register(_exit_now)
 
     try:
         import ctypes
@@ -82,7 +100,7 @@ def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, bac
         import multiprocessing as mp
 
         ctx = mp.get_context("spawn")
-        ex = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=_die_with_parent,
+        ex = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=_worker_init,
                                  initargs=(os.getpid(),))
         try:
             futs = {ex.submit(_run_one, fn, i, item): i for i, item in enumerate(items)}
@@ -94,7 +112,7 @@ def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, bac
                     results[i] = UnitResult(index=i, ok=False, error=f"worker crashed: {e}")
         except BaseException:  # Ctrl-C or an error in the parent: stop the workers now, not after the queue drains
             ex.shutdown(wait=False, cancel_futures=True)
-            for proc in list(getattr(ex, "_processes", {}).values()):
+            for proc in list((getattr(ex, "_processes", None) or {}).values()):
                 proc.terminate()
             raise
         ex.shutdown(wait=True)
