@@ -276,6 +276,20 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
     d = Path(a["demo_dir"])
     run_dir = Path(a["out"]) / "runs" / variant / f"seed_{seed}"
     result = run_dir / "result.json"
+    sets = {"data.shards": str(d / "shards"), "data.vocab": a["vocab"], "data.labels": str(d / "labels"),
+            "data.negatives": str(d / "negatives"), "out_dir": str(run_dir), "seed": seed,
+            "optim.max_steps": a["steps"], "val_every": a["val_every"], "log_every": 50,
+            "threads": a["threads"], "data.val_max_scenes": 0} | VARIANTS[variant]
+    cfg = tiny_cpu(**sets)
+    if (run_dir / "config.json").exists():  # a finished or interrupted run of another recipe is never reused
+        from dawam.trainer import config_changes
+        from dawam_core.config import to_dict
+
+        changes = config_changes(json.loads((run_dir / "config.json").read_text()),
+                                 json.loads(json.dumps(to_dict(cfg))))
+        if changes:
+            raise ValueError(f"{run_dir}: trained with another configuration ({'; '.join(changes[:4])}); use another "
+                             "--out for today's recipe")
     if result.exists():
         return json.loads(result.read_text())
     torch.set_num_threads(a["threads"])
@@ -284,13 +298,9 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
 
     if ev.CONTEXT_CACHE is None:  # this worker process evaluates every run on the same scenes: build contexts once
         ev.CONTEXT_CACHE = {}
-    sets = {"data.shards": str(d / "shards"), "data.vocab": a["vocab"], "data.labels": str(d / "labels"),
-            "data.negatives": str(d / "negatives"), "out_dir": str(run_dir), "seed": seed,
-            "optim.max_steps": a["steps"], "val_every": a["val_every"], "log_every": 50,
-            "threads": a["threads"], "data.val_max_scenes": 0} | VARIANTS[variant]
     t0 = time.perf_counter()
     if not (run_dir / "manifest.json").exists():
-        Trainer(tiny_cpu(**sets), log=lambda *x, **k: None).fit(resume="latest")
+        Trainer(cfg, log=lambda *x, **k: None).fit(resume="latest")
     train_s = time.perf_counter() - t0
     model, cfg, vocab = load_run(run_dir, "best")
     best = json.loads((run_dir / "best.json").read_text())

@@ -238,6 +238,29 @@ def _worker_error(e: BaseException) -> BaseException:
         return RuntimeError(last)
 
 
+# Keys a resumed run may change: how long it trains, how often it logs, validates and checkpoints, where it runs, and
+# where its inputs now lie (their contents are checked by hash when training starts). Any other change would make the
+# checkpoints a mix of two configurations, so resuming refuses it.
+RESUMABLE_KEYS: frozenset[str] = frozenset({
+    "optim.max_steps", "optim.epochs", "log_every", "val_every", "ckpt_every", "keep_last", "threads", "device",
+    "data.num_workers", "data.cache", "data.shards", "data.vocab", "data.labels", "data.negatives", "out_dir",
+    "init_from"})
+
+
+def config_changes(stored: dict[str, Any], current: dict[str, Any], prefix: str = "") -> list[str]:
+    """``key: old -> new`` for every leaf of two config dicts (``to_dict``, JSON-normalised) that differs, outside
+    :data:`RESUMABLE_KEYS`."""
+    out = []
+    for k in sorted(set(stored) | set(current)):
+        key = f"{prefix}{k}"
+        a, b = stored.get(k), current.get(k)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += config_changes(a, b, key + ".")
+        elif a != b and key not in RESUMABLE_KEYS:
+            out.append(f"{key}: {a!r} -> {b!r}")
+    return out
+
+
 class Trainer:
     """Holds model, optimiser, scheduler, data order and RNG state; :meth:`fit` is the loop."""
 
@@ -493,6 +516,14 @@ class Trainer:
         if not list_checkpoints(self.run_dir):
             return False
         path = resolve(self.run_dir, which)
+        stored_cfg = self.run_dir / "config.json"
+        if stored_cfg.exists():
+            changes = config_changes(json.loads(stored_cfg.read_text()), json.loads(json.dumps(to_dict(self.cfg))))
+            if changes:
+                more = f"; {len(changes) - 4} more" if len(changes) > 4 else ""
+                raise ArtifactError(f"{stored_cfg}: the run was trained with another configuration ("
+                                    + "; ".join(changes[:4]) + more
+                                    + "): resume with the run's configuration or use another --out")
         model_state, train_state, meta = load_checkpoint(path)
         want = meta.get("vocab_sha256")
         if want and want != self.vocab_sha256:

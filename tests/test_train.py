@@ -192,3 +192,17 @@ def test_eval_context_cache_and_selection_rules_match_plain_eval(data_dir, tmp_p
             assert [r[f"{name}.PDMS"] for r in res.rows] == plain[name]
         assert set(res.table) == {"paper", "prior", "constant_velocity", "expert", "oracle_vocab"}
     assert model.cfg is cfg.model  # the rules do not leak into the model's config
+
+
+def test_resume_refuses_another_configuration(data_dir, tmp_path):
+    from dawam_core.io import ArtifactError
+
+    run = tmp_path / "run"
+    Trainer(_cfg(data_dir, run, **{"optim.max_steps": 2})).fit()
+    changed = Trainer(_cfg(data_dir, run, **{"optim.max_steps": 4, "loss.target_smoothing": 0.1}))
+    with pytest.raises(ArtifactError, match=r"config\.json: the run was trained with another configuration "
+                                            r"\(loss\.target_smoothing: 0\.05 -> 0\.1\)"):
+        changed.resume()
+    # training longer, logging differently or on other threads is a resume, not another run
+    longer = Trainer(_cfg(data_dir, run, **{"optim.max_steps": 4, "log_every": 2, "threads": 2}))
+    assert longer.resume() and longer.step == 2
