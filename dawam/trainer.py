@@ -518,7 +518,11 @@ class Trainer:
         path = resolve(self.run_dir, which)
         stored_cfg = self.run_dir / "config.json"
         if stored_cfg.exists():
-            changes = config_changes(json.loads(stored_cfg.read_text()), json.loads(json.dumps(to_dict(self.cfg))))
+            try:
+                stored = json.loads(stored_cfg.read_text())
+            except ValueError as e:
+                raise ArtifactError(f"{stored_cfg}: not a readable run configuration ({e})") from None
+            changes = config_changes(stored, json.loads(json.dumps(to_dict(self.cfg))))
             if changes:
                 more = f"; {len(changes) - 4} more" if len(changes) > 4 else ""
                 raise ArtifactError(f"{stored_cfg}: the run was trained with another configuration ("
