@@ -825,14 +825,7 @@ def _path_pose_raw(q, base, n, length, progress, states, out, r, heading_sin, he
         hi = n - 1
     else:
         q = min(max(q, 1e-5), length)
-        lo_i, hi_i = 0, n
-        while lo_i < hi_i:  # searchsorted(progress, q), side left
-            mid = (lo_i + hi_i) >> 1
-            if progress[base + mid] < q:
-                lo_i = mid + 1
-            else:
-                hi_i = mid
-        hi = min(max(lo_i, 1), n - 1)
+        hi = min(max(_lower_bound(progress[base:base + n], q), 1), n - 1)
     hi += base
     lo = hi - 1
     dp = progress[hi] - progress[lo]
@@ -910,6 +903,7 @@ def idm_begin(t, heading, poses, prog, vel, v_target, path_of, upd_ptr, upd_prog
     n_paths, n_rings = ring_prog.shape[0], ring_ptr.shape[0] - 1
     h_e = math.hypot(hl_e, hw_e)
     d_ring = np.empty(n_rings)
+    d_centre = np.empty(nu)  # ego centre to object centre, for the objects ahead
     for r in range(m):
         p = path_of[r]
         cur = prog[r, t - 1]
@@ -936,15 +930,15 @@ def idm_begin(t, heading, poses, prog, vel, v_target, path_of, upd_ptr, upd_prog
         ub = ring_d
         for j in range(nu):
             if upd_prog[tab + j] > cur:
-                ub = min(ub, math.hypot(cx - upd_cx[o0 + j], cy - upd_cy[o0 + j]))
+                d_centre[j] = math.hypot(cx - upd_cx[o0 + j], cy - upd_cy[o0 + j])
+                ub = min(ub, d_centre[j])
         # argmin over [objects, red lights] of the distance where ahead, first on ties
         best, k_best, ahead = np.inf, 0, False
         for j in range(nu):
             o = o0 + j
             if upd_prog[tab + j] > cur:
                 ahead = True
-                dc = math.hypot(cx - upd_cx[o], cy - upd_cy[o])
-                if dc - math.hypot(upd_hl[o], upd_hw[o]) - h_e <= ub + 1e-6:
+                if d_centre[j] - math.hypot(upd_hl[o], upd_hw[o]) - h_e <= ub + 1e-6:
                     d = _box_distance(cx, cy, eyaw, hl_e, hw_e, upd_cx[o], upd_cy[o], upd_yaw[o], upd_hl[o],
                                       upd_hw[o])
                     if d < best:

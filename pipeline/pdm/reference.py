@@ -212,7 +212,21 @@ class _PathPlan:
     member_prog: np.ndarray  # (P,) the progress of its centroid on the path
 
 
-def _path_plan(path: _Path, objs: _Objects, ego, params: ReferencePlannerParams, corridor_len_m: float) -> _PathPlan:
+@dataclass(frozen=True)
+class _Forecast:
+    """The observation at every leading-object update step (computed once, shared by the paths and the unroll)."""
+
+    steps: np.ndarray  # (T,) the update steps: every leading_agent_update steps
+    centers: np.ndarray  # (T, N, 2) the objects' forecast centres then
+
+
+def _forecast(objs: _Objects, params: ReferencePlannerParams) -> _Forecast:
+    steps = np.arange(params.leading_agent_update, SIM_STEPS + 1, params.leading_agent_update)
+    dt = np.array([_forecast_dt(t, params.forecast_res) for t in steps])
+    return _Forecast(steps, objs.center0[None] + dt[:, None, None] * objs.dxy[None])
+
+
+def _path_plan(path: _Path, objs: _Objects, fc: _Forecast, ego, corridor_len_m: float) -> _PathPlan:
     s_init = float(path.project(np.zeros((1, 2)))[0])
     corridor = path.substring(s_init, s_init + corridor_len_m)
     half_w = ego.width_m / 2
@@ -221,11 +235,10 @@ def _path_plan(path: _Path, objs: _Objects, ego, params: ReferencePlannerParams,
     ring_c = np.array([_centroid(objs.red_rings[r]) for r in rings]).reshape(-1, 2)
     ring_prog = path.project(ring_c) if rings else np.zeros(0)
     # every update step's corridor objects and their progress, found in one batch (the forecast is known upfront)
-    steps = np.arange(params.leading_agent_update, SIM_STEPS + 1, params.leading_agent_update)
-    return _PathPlan(path, s_init, rings, ring_prog, *_corridor_members(objs, steps, corridor, half_w, params, path))
+    return _PathPlan(path, s_init, rings, ring_prog, *_corridor_members(objs, fc, corridor, half_w, path))
 
 
-def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarray, ego,
+def _unroll(plans: list[_PathPlan], objs: _Objects, fc: _Forecast, v0: float, targets: np.ndarray, ego,
             params: ReferencePlannerParams) -> np.ndarray:
     """The proposals (len(plans) * len(targets), 41, 3): path-major, all paths unrolled together, each step by the
     compiled :func:`pipeline.pdm.kernels.idm_begin` and :func:`~pipeline.pdm.kernels.idm_advance` with numpy's
@@ -248,19 +261,18 @@ def _unroll(plans: list[_PathPlan], objs: _Objects, v0: float, targets: np.ndarr
     path_base = np.concatenate([[0], np.cumsum(path_n)[:-1]]).astype(np.int64)
     path_length = np.array([pl.path.length for pl in plans])[path_of]
     # the leading-object tables, every update step's at once
-    steps = np.arange(params.leading_agent_update, SIM_STEPS + 1, params.leading_agent_update)
     step_of = np.concatenate([pl.member_step for pl in plans]).astype(np.int64)
     path_ix = np.concatenate([np.full(len(pl.member_step), i) for i, pl in enumerate(plans)]).astype(np.int64)
     obj = np.concatenate([pl.member_obj for pl in plans]).astype(np.int64)
     obj_prog = np.concatenate([pl.member_prog for pl in plans]).astype(np.float64)
-    key, inv = np.unique(step_of * max(1, objs.num) + obj, return_inverse=True)
-    u_of, union = key // max(1, objs.num), key % max(1, objs.num)
-    upd_ptr = np.searchsorted(u_of, np.arange(len(steps) + 1)).astype(np.int64)
+    n_obj = max(1, objs.num)
+    key, inv = np.unique(step_of * n_obj + obj, return_inverse=True)
+    u_of, union = key // n_obj, key % n_obj
+    upd_ptr = np.searchsorted(u_of, np.arange(len(fc.steps) + 1)).astype(np.int64)
     nu = np.diff(upd_ptr)
     upd_prog = np.full(n_paths * len(key), np.nan)
     upd_prog[n_paths * upd_ptr[step_of] + path_ix * nu[step_of] + (inv - upd_ptr[step_of])] = obj_prog
-    dt = np.array([_forecast_dt(int(t), params.forecast_res) for t in steps])[u_of]
-    centers = objs.center0[union] + dt[:, None] * objs.dxy[union]
+    centers = fc.centers[u_of, union]
     rings = sorted({ri for pl in plans for ri in pl.rings})  # red lights meeting some path's corridor
     ring_prog = np.full((n_paths, len(rings)), np.nan)  # NaN: not on that path (never ahead)
     for i, pl in enumerate(plans):
@@ -306,14 +318,13 @@ def _centroid(ring: np.ndarray) -> np.ndarray:
     return np.array([((x + xn) * cross).sum() / (6 * area), ((y + yn) * cross).sum() / (6 * area)])
 
 
-def _corridor_members(objs: _Objects, steps: np.ndarray, corridor: np.ndarray, half_w: float,
-                      params: ReferencePlannerParams, path: _Path) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per update step (index into ``steps``): the non-ignored objects (observation order) that meet the corridor
+def _corridor_members(objs: _Objects, fc: _Forecast, corridor: np.ndarray, half_w: float, path: _Path
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per update step (index into ``fc.steps``): the non-ignored objects (observation order) that meet the corridor
     (distance to the corridor line <= half the ego width) and the progress of their centroids on the path."""
     if not objs.num:
         return np.zeros(0, np.int64), np.zeros(0, np.int64), np.zeros(0)
-    dt = np.array([_forecast_dt(t, params.forecast_res) for t in steps])
-    centers = objs.center0[None] + dt[:, None, None] * objs.dxy[None]  # (T, N, 2)
+    centers = fc.centers
     reach = np.hypot(objs.half_length, objs.half_width) + half_w
     pt, pn = corridor_hits(np.ascontiguousarray(centers[..., 0]), np.ascontiguousarray(centers[..., 1]),
                            objs.ignored[:objs.num], objs.yaw.astype(np.float64), objs.half_length.astype(np.float64),
@@ -346,8 +357,9 @@ def proposal_poses(ctx, inp: PlannerInputs, params: ReferencePlannerParams = DEF
     center = np.asarray(inp.centerline, np.float64)
     paths = [center] + [_Path.parallel(center, off) for off in params.lateral_offsets_m]
     v0 = float(ctx.init_state[3])  # the rear axle's longitudinal velocity
-    plans = [_path_plan(_Path(p), objs, ego, params, corridor_len) for p in paths]
-    poses = _unroll(plans, objs, v0, targets, ego, params)
+    fc = _forecast(objs, params)
+    plans = [_path_plan(_Path(p), objs, fc, ego, corridor_len) for p in paths]
+    poses = _unroll(plans, objs, fc, v0, targets, ego, params)
     poses[..., 2] = np.unwrap(poses[..., 2], axis=1)
     return poses, objs
 
