@@ -270,7 +270,7 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
 
     from dawam.recipes import tiny_cpu
     from dawam.run import load_run
-    from dawam.trainer import Trainer
+    from dawam.trainer import Trainer, check_run_config
     from dawam_core.io import atomic_write_json
 
     d = Path(a["demo_dir"])
@@ -281,15 +281,7 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
             "optim.max_steps": a["steps"], "val_every": a["val_every"], "log_every": 50,
             "threads": a["threads"], "data.val_max_scenes": 0} | VARIANTS[variant]
     cfg = tiny_cpu(**sets)
-    if (run_dir / "config.json").exists():  # a finished or interrupted run of another recipe is never reused
-        from dawam.trainer import config_changes
-        from dawam_core.config import to_dict
-
-        changes = config_changes(json.loads((run_dir / "config.json").read_text()),
-                                 json.loads(json.dumps(to_dict(cfg))))
-        if changes:
-            raise ValueError(f"{run_dir}: trained with another configuration ({'; '.join(changes[:4])}); use another "
-                             "--out for today's recipe")
+    check_run_config(run_dir, cfg)  # a finished or interrupted run of another recipe is never reused
     if result.exists():
         return json.loads(result.read_text())
     torch.set_num_threads(a["threads"])

@@ -261,6 +261,23 @@ def config_changes(stored: dict[str, Any], current: dict[str, Any], prefix: str 
     return out
 
 
+def check_run_config(run_dir: Path, cfg: TrainConfig) -> None:
+    """Refuse, in one line naming the keys, to continue (or reuse) ``run_dir`` when its ``config.json`` differs from
+    ``cfg`` outside :data:`RESUMABLE_KEYS`; a run directory without one passes."""
+    stored_cfg = Path(run_dir) / "config.json"
+    if not stored_cfg.exists():
+        return
+    try:
+        stored = json.loads(stored_cfg.read_text())
+    except ValueError as e:
+        raise ArtifactError(f"{stored_cfg}: not a readable run configuration ({e})") from None
+    changes = config_changes(stored, json.loads(json.dumps(to_dict(cfg))))
+    if changes:
+        more = f"; {len(changes) - 4} more" if len(changes) > 4 else ""
+        raise ArtifactError(f"{stored_cfg}: the run was trained with another configuration ({'; '.join(changes[:4])}"
+                            f"{more}): resume with the run's configuration or use another --out")
+
+
 class Trainer:
     """Holds model, optimiser, scheduler, data order and RNG state; :meth:`fit` is the loop."""
 
@@ -516,18 +533,7 @@ class Trainer:
         if not list_checkpoints(self.run_dir):
             return False
         path = resolve(self.run_dir, which)
-        stored_cfg = self.run_dir / "config.json"
-        if stored_cfg.exists():
-            try:
-                stored = json.loads(stored_cfg.read_text())
-            except ValueError as e:
-                raise ArtifactError(f"{stored_cfg}: not a readable run configuration ({e})") from None
-            changes = config_changes(stored, json.loads(json.dumps(to_dict(self.cfg))))
-            if changes:
-                more = f"; {len(changes) - 4} more" if len(changes) > 4 else ""
-                raise ArtifactError(f"{stored_cfg}: the run was trained with another configuration ("
-                                    + "; ".join(changes[:4]) + more
-                                    + "): resume with the run's configuration or use another --out")
+        check_run_config(self.run_dir, self.cfg)
         model_state, train_state, meta = load_checkpoint(path)
         want = meta.get("vocab_sha256")
         if want and want != self.vocab_sha256:
