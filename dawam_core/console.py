@@ -19,6 +19,7 @@ def progress(items: Iterable[T], total: int | None = None, desc: str = "", unit:
         return items
     from tqdm import tqdm
 
+    tqdm.monitor_interval = 0  # no monitor thread: a process with one thread can fork its pool workers
     return tqdm(items, total=total, desc=desc, unit=unit, dynamic_ncols=True, leave=False)
 
 

@@ -32,7 +32,6 @@ The stage is :mod:`pipeline.stages.mine`; the file format :mod:`pipeline.formats
 
 from __future__ import annotations
 
-import os
 from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
@@ -259,7 +258,7 @@ class BankHandle:
     sha: str
 
 
-_BANKS: dict[tuple[str, str, str, int], BankHandle] = {}  # per process: built once, reused for every shard
+_BANKS: dict[tuple[str, str, str], BankHandle] = {}  # per process (and its forked workers): built once per bank
 
 
 def bank_sha(bank_dir: Path) -> str:
@@ -277,7 +276,7 @@ def bank_handle(bank_dir: Path, distance: str) -> BankHandle:
     from bank.retrieval import Retriever
 
     sha = bank_sha(bank_dir)
-    key = (str(bank_dir.resolve()), sha, distance, os.getpid())
+    key = (str(bank_dir.resolve()), sha, distance)  # in-memory arrays only: a forked pool worker reuses it
     h = _BANKS.get(key)
     if h is None:
         b = load_bank(bank_dir)

@@ -373,14 +373,17 @@ def _alive(pid: int) -> bool:
         return False
 
 
-def test_workers_die_with_a_killed_parent(pipeline_dir, tmp_path):
-    env = os.environ | {"DAWAM_NO_PROGRESS": "1", "PYTHONPATH": str(ROOT)}
+@pytest.mark.parametrize("start_method", ["fork", "spawn"])
+def test_workers_die_with_a_killed_parent(pipeline_dir, tmp_path, start_method):
+    env = os.environ | {"DAWAM_NO_PROGRESS": "1", "PYTHONPATH": str(ROOT), "DAWAM_START_METHOD": start_method}
     args = STAGES["label"](pipeline_dir, str(tmp_path / "labels"))
     proc = subprocess.Popen(_cli(args), cwd=ROOT, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     workers: set[int] = set()
     deadline = time.monotonic() + 20
     while len(workers) < 2 and time.monotonic() < deadline and proc.poll() is None:
-        workers |= {p for p in _children(proc.pid) if b"spawn_main" in Path(f"/proc/{p}/cmdline").read_bytes()}
+        # the pool's workers, not spawn's resource tracker
+        workers |= {p for p in _children(proc.pid)
+                    if b"resource_tracker" not in Path(f"/proc/{p}/cmdline").read_bytes()}
         time.sleep(0.01)
     proc.send_signal(signal.SIGKILL)
     proc.wait()

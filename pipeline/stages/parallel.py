@@ -2,13 +2,21 @@
 
 Results come back in input order whatever the backend, so outputs do not depend on ``workers``. A unit that raises
 is reported as a failure for that unit only; the others proceed.
+
+Process workers are forked from the stage's process when it runs no other Python thread (Linux), so they start at
+once with every module, compiled kernel and per-process cache (e.g. the mining bank) the stage already loaded;
+spawned otherwise (``DAWAM_START_METHOD=spawn`` forces it), which costs each worker its imports (about 1 s for
+``mine``, which needs torch). Each worker runs torch on one intra-op thread, as PyTorch's DataLoader workers do:
+``--workers`` processes, not ``--workers`` x cores threads, and a forked child never enters the parent's OpenMP pool.
 """
 
 from __future__ import annotations
 
 import os
 import sys
+import threading
 import traceback
+import warnings
 from collections.abc import Callable, Sequence
 from concurrent.futures import ProcessPoolExecutor, as_completed
 from dataclasses import dataclass
@@ -54,13 +62,36 @@ def _exit_now() -> None:
     os._exit(0)
 
 
+def start_method() -> str:
+    """``fork`` when this process runs no other Python thread and the platform has it, else ``spawn``; the
+    ``DAWAM_START_METHOD`` environment variable (``fork`` or ``spawn``) overrides."""
+    import multiprocessing as mp
+
+    forced = os.environ.get("DAWAM_START_METHOD", "")
+    if forced:
+        if forced not in ("fork", "spawn"):
+            raise ValueError(f"DAWAM_START_METHOD={forced!r}: choose fork or spawn")
+        return forced
+    # a thread of the parent may hold a lock (stdio, logging) at the fork, which the child would wait on forever
+    return "fork" if "fork" in mp.get_all_start_methods() and threading.active_count() == 1 else "spawn"
+
+
 def _worker_init(parent_pid: int) -> None:
     """Pool-worker initializer: ask Linux to SIGKILL this worker when its parent dies (``prctl(PR_SET_PDEATHSIG)``),
     so a killed ``dawam-pipeline`` never leaves ``--workers`` processes running (elsewhere a watcher thread exits
-    the worker once the parent is gone), and make the worker's normal exit immediate (:func:`_exit_now`)."""
+    the worker once the parent is gone); one torch thread per worker; make the worker's normal exit immediate
+    (:func:`_exit_now`; a forked worker leaves through ``os._exit`` anyway)."""
     import atexit
     import signal
 
+    from threadpoolctl import threadpool_limits
+
+    os.environ["OMP_NUM_THREADS"] = "1"  # for torch and BLAS loaded later in a spawned worker
+    # BLAS and OpenMP pools already loaded (a forked worker has all of the parent's): two workers each spinning a
+    # two-thread OpenBLAS pool made mining 3x slower per unit on 2 cores
+    threadpool_limits(1)
+    if "torch" in sys.modules:  # before any op, so a forked worker never enters the parent's OpenMP team
+        sys.modules["torch"].set_num_threads(1)
     atexit.register(_exit_now)
 
     try:
@@ -99,11 +130,16 @@ def map_units(fn: Callable[[T], R], items: Sequence[T], *, workers: int = 0, bac
     elif backend == "process":
         import multiprocessing as mp
 
-        ctx = mp.get_context("spawn")
+        ctx = mp.get_context(start_method())
         ex = ProcessPoolExecutor(max_workers=max(1, workers), mp_context=ctx, initializer=_worker_init,
                                  initargs=(os.getpid(),))
         try:
-            futs = {ex.submit(_run_one, fn, i, item): i for i, item in enumerate(items)}
+            with warnings.catch_warnings():
+                # Python >= 3.12 warns on any fork while native threads exist (numpy's BLAS pool always does);
+                # start_method() forks only when no other Python thread could hold a lock the child needs
+                warnings.filterwarnings("ignore", r"This process .* is multi-threaded, use of fork\(\)",
+                                        DeprecationWarning)
+                futs = {ex.submit(_run_one, fn, i, item): i for i, item in enumerate(items)}
             for fut in progress(as_completed(futs), total=n, desc=desc, unit=unit):
                 i = futs[fut]
                 try:
