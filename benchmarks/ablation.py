@@ -23,6 +23,8 @@ evaluated on them: a held-out source no run trains on, reported separately.
 | smooth05_egonoise1 | DA-WAM + target smoothing 0.05 + ego noise 1 (both in the tiny recipe now) | (ours) |
 | no_smooth_noise | DA-WAM without them (the recipe before) | (ours) |
 | scorer_plain, ego_add, imitation | the scorer without (the paper's inputs) / with only one of +ego, +imi | (ours) |
+| paper_rule | DA-WAM with the checkpoint selected by argmax ŝ (plan_prior_weight = 0) | (ours) |
+| pdm_utility (+ _paper_rule) | utility MLP as a residual on the predicted factors' PDM score | (ours) |
 
 Output (``OUT``, default ``DEMO_DIR/ablation``): ``runs/VARIANT/seed_S/`` (the run, and ``result.json`` with the
 per-scene PDMS of every rule and source: a (variant, seed) with a ``result.json`` is done, an interrupted training
@@ -97,7 +99,15 @@ SCORER: dict[str, dict[str, Any]] = {
 SELECTION: dict[str, dict[str, Any]] = {
     "paper_rule": {"model.plan_prior_weight": 0.0},
 }
-VARIANTS: dict[str, dict[str, Any]] = TABLE3 | REGULARISED | SCORER | SELECTION | SWEEP
+# The utility head as a residual on the PDM score aggregated from the predicted factors (docs/training.md): argmax ŝ
+# picks unsafe candidates the factor heads already flag; the aggregation vetoes them unless h_i argues otherwise.
+UTILITY: dict[str, dict[str, Any]] = {
+    "pdm_utility": {"model.scorer_utility": "pdm_residual"},
+    "pdm_utility_paper_rule": {"model.scorer_utility": "pdm_residual", "model.plan_prior_weight": 0.0},
+}
+# run order: Table 3 first, then our own groups, then the candidate sweep
+GROUPS: tuple[dict[str, dict[str, Any]], ...] = (TABLE3, REGULARISED, SCORER, SELECTION, UTILITY, SWEEP)
+VARIANTS: dict[str, dict[str, Any]] = {k: v for group in GROUPS for k, v in group.items()}
 LABELS = {
     "no_future": "no future", "shared_global": "shared global future", "current_latent": "current latent",
     "action_conditioned_no_hn": "action-conditioned, no hard negatives",
@@ -112,6 +122,8 @@ LABELS = {
     "scorer_plain": "DA-WAM, plain scorer (no ego token on its queries, no imitation head)",
     "ego_add": "DA-WAM, scorer with the ego token only", "imitation": "DA-WAM, scorer with the imitation head only",
     "paper_rule": "DA-WAM, checkpoint selected with argmax ŝ",
+    "pdm_utility": "DA-WAM, utility = MLP residual on the factors' PDM score",
+    "pdm_utility_paper_rule": "DA-WAM, PDM-residual utility, checkpoint selected with argmax ŝ",
 }
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
@@ -442,11 +454,10 @@ def main(argv: list[str] | None = None) -> None:
     a = {"demo_dir": str(d), "out": str(out), "vocab": vocab, "steps": args.steps,
          "val_every": args.val_every or max(1, args.steps // 4), "threads": args.threads,
          "prior_weight": args.prior_weight, "av2_shards": str(av2_shards) if av2_shards else ""}
-    # Table 3 first, then the regulariser, scorer and selection runs, then the candidate sweep, each seed-major: an
-    # interrupted sweep leaves the variants of a group with about the same number of seeds
+    # group by group (GROUPS), each seed-major: an interrupted sweep leaves the variants of a group with about the
+    # same number of seeds
     seeds = range(args.seed_start, args.seed_start + args.seeds)
-    units = [(v, s) for group in (TABLE3, REGULARISED, SCORER, SELECTION, SWEEP) for s in seeds for v in variants
-             if v in group]
+    units = [(v, s) for group in GROUPS for s in seeds for v in variants if v in group]
     jobs = args.jobs or default_jobs(args.threads)
     print(f"ablation: {len(units)} runs ({len(variants)} variants × {args.seeds} seeds), {jobs} parallel, "
           f"{args.threads} thread(s) each -> {out}", flush=True)

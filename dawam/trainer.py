@@ -261,6 +261,16 @@ def config_changes(stored: dict[str, Any], current: dict[str, Any], prefix: str 
     return out
 
 
+def _fill_missing(stored: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
+    out = dict(stored)
+    for k, v in defaults.items():
+        if k not in out:
+            out[k] = v
+        elif isinstance(v, dict) and isinstance(out[k], dict):
+            out[k] = _fill_missing(out[k], v)
+    return out
+
+
 def check_run_config(run_dir: Path, cfg: TrainConfig) -> None:
     """Refuse, in one line naming the keys, to continue (or reuse) ``run_dir`` when its ``config.json`` differs from
     ``cfg`` outside :data:`RESUMABLE_KEYS`; a run directory without one passes."""
@@ -271,7 +281,9 @@ def check_run_config(run_dir: Path, cfg: TrainConfig) -> None:
         stored = json.loads(stored_cfg.read_text())
     except ValueError as e:
         raise ArtifactError(f"{stored_cfg}: not a readable run configuration ({e})") from None
-    changes = config_changes(stored, json.loads(json.dumps(to_dict(cfg))))
+    # a key the run's config lacks was added after the run; its default is the behaviour the run was trained with
+    changes = config_changes(_fill_missing(stored, json.loads(json.dumps(to_dict(TrainConfig())))),
+                             json.loads(json.dumps(to_dict(cfg))))
     if changes:
         more = f"; {len(changes) - 4} more" if len(changes) > 4 else ""
         raise ArtifactError(f"{stored_cfg}: the run was trained with another configuration ({'; '.join(changes[:4])}"

@@ -450,6 +450,28 @@ def test_scorer_imitation_head_feeds_the_utility_and_is_trained():
     assert DAWAM(tiny_model_config(), vocab)(inp, tt.candidates).imitation_logits is None
 
 
+def test_pdm_residual_utility_is_the_factors_pdm_score_plus_the_mlp():
+    cfg = tiny_model_config(scorer_utility="pdm_residual")
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab)
+    out, losses = training_step(model, inp, tt, LossConfig())
+    losses["total"].backward()
+    assert model.scorer.factor_head.weight.grad.abs().sum() > 0
+    # with the MLP's last layer zeroed, s_hat = logit(NC * DAC * (5 EP + 5 TTC + 2 C) / 12) of the predicted factor
+    # probabilities
+    with torch.no_grad():
+        model.scorer.utility_head[-1].weight.zero_()
+        model.scorer.utility_head[-1].bias.zero_()
+        zeroed = model(inp, tt.candidates, tt.candidate_valid)
+    pdm0 = {f: torch.sigmoid(zeroed.factor_logits[..., i]) for i, f in enumerate(cfg.factors)}
+    want = torch.logit((pdm0["NC"] * pdm0["DAC"] * (5 * pdm0["EP"] + 5 * pdm0["TTC"] + 2 * pdm0["C"]) / 12
+                        ).clamp(1e-4, 1 - 1e-4))
+    valid = tt.candidate_valid
+    torch.testing.assert_close(zeroed.scores[valid], want[valid])
+    with pytest.raises(ValueError, match="factors lack"):
+        tiny_model_config(scorer_utility="pdm_residual", factors=("NC", "DAC", "EP"), continuous_factors=("EP",))
+
+
 @pytest.mark.parametrize("tokens", ["dense", "compact"])
 def test_pred_loss_gradient_reaches_only_expert_matched_candidate(tokens):
     cfg = tiny_model_config(future_tokens=tokens)

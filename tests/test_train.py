@@ -206,3 +206,11 @@ def test_resume_refuses_another_configuration(data_dir, tmp_path):
     # training longer, logging differently or on other threads is a resume, not another run
     longer = Trainer(_cfg(data_dir, run, **{"optim.max_steps": 4, "log_every": 2, "threads": 2}))
     assert longer.resume() and longer.step == 2
+    # a run from before a key existed was trained with that key's default: it resumes, and only a non-default
+    # value of the new key is another configuration
+    stored = json.loads((run / "config.json").read_text())
+    del stored["model"]["scorer_utility"]
+    (run / "config.json").write_text(json.dumps(stored))
+    assert Trainer(_cfg(data_dir, run, **{"optim.max_steps": 4})).resume()
+    with pytest.raises(ArtifactError, match=r"model\.scorer_utility: 'mlp' -> 'pdm_residual'"):
+        Trainer(_cfg(data_dir, run, **{"optim.max_steps": 4, "model.scorer_utility": "pdm_residual"})).resume()

@@ -16,6 +16,10 @@ from dawam_core.config import field_help
 DEFAULT_FACTORS: tuple[str, ...] = ("NC", "DAC", "EP", "TTC", "C")
 # Factors whose labels are continuous in [0, 1] (MSE); all others are binary-valued (BCE).
 DEFAULT_CONTINUOUS_FACTORS: tuple[str, ...] = ("EP",)
+# NAVSIM v1 PDM score from its factors (docs/pdm_labels.md): multipliers x weighted mean of the rest. The
+# "pdm_residual" utility head aggregates the predicted factor probabilities the same way.
+PDM_MULTIPLIER_FACTORS: tuple[str, ...] = ("NC", "DAC")
+PDM_FACTOR_WEIGHTS: dict[str, float] = {"EP": 5.0, "TTC": 5.0, "C": 2.0}
 
 FutureMode = Literal["none", "shared_global", "current_latent", "action_conditioned"]
 EncoderMode = Literal["frozen", "lora", "full"]
@@ -112,6 +116,10 @@ class ModelConfig:
         "scorer: one more linear head on h_i predicting the candidate's closeness to the expert, "
         "exp(-ADE / loss.imitation_temperature_m), whose sigmoid joins the utility head's input (training "
         "supervises it; inference needs no expert)", default=False)
+    scorer_utility: Literal["mlp", "pdm_residual"] = field_help(
+        "utility head: an MLP on [h_i ; sigmoid(q_hat_i)] (paper), or that MLP as a residual on the logit of the "
+        "PDM score aggregated from the predicted factors (NC x DAC x (5 EP + 5 TTC + 2 C) / 12), so a candidate "
+        "predicted unsafe is vetoed unless h_i argues otherwise", default="mlp")
     factors: tuple[str, ...] = field_help("factor heads, in label-column order", default=DEFAULT_FACTORS)
     continuous_factors: tuple[str, ...] = field_help("factors trained with MSE (others BCE)",
                                                      default=DEFAULT_CONTINUOUS_FACTORS)
@@ -152,6 +160,10 @@ class ModelConfig:
                              "vit_image_patch_embed=True)")
         if self.encoder_features == "hierarchical" and self.encoder_version == "2.0":
             raise ValueError("encoder_features='hierarchical' needs encoder_version='2.1' (2.0 has one final norm)")
+        missing = (set(PDM_MULTIPLIER_FACTORS) | set(PDM_FACTOR_WEIGHTS)) - set(self.factors)
+        if self.scorer_utility == "pdm_residual" and missing:
+            raise ValueError(f"scorer_utility='pdm_residual' aggregates the PDM score's factors; factors lack "
+                             f"{sorted(missing)}")
         if self.plan_prior_weight < 0:
             raise ValueError("plan_prior_weight must be >= 0")
         if self.lora_rank < 1:

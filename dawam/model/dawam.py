@@ -203,8 +203,8 @@ class DAWAM(nn.Module):
         elif cfg.future == "current_latent" and cfg.future_tokens == "compact":
             self.current_queries = nn.Parameter(torch.randn(cfg.num_poses, d) * 0.02)
             self.current_pool = CrossBlock(d, heads, ratio)
-        self.scorer = TrajectoryScorer(d, heads, ratio, cfg.scorer_depth, cfg.num_future_tokens, len(cfg.factors),
-                                       imitation=cfg.scorer_imitation)
+        self.scorer = TrajectoryScorer(d, heads, ratio, cfg.scorer_depth, cfg.num_future_tokens, cfg.factors,
+                                       imitation=cfg.scorer_imitation, utility=cfg.scorer_utility)
         vocab = _as_vocab(vocabulary)
         self.proposal = (ProposalHead(vocab, d, heads, ratio, cfg.proposal_depth, cfg.traj_x_scale_m,
                                       cfg.traj_y_scale_m) if vocab is not None else None)

@@ -9,7 +9,10 @@ scene and shared by the N candidates, which keeps N = 32 dense futures affordabl
 Heads: one linear layer gives the factor logits q_hat_i (one output per factor, i.e. dedicated linear heads); the
 utility head is an MLP on ``[h_i ; sigmoid(q_hat_i)]`` giving the utility logit s_hat_i. Inference = argmax s_hat_i.
 With ``imitation`` one more linear head gives an imitation logit (the candidate's closeness to the expert, trained
-by :func:`dawam.losses.imitation_loss`) whose sigmoid joins the utility head's input.
+by :func:`dawam.losses.imitation_loss`) whose sigmoid joins the utility head's input. With
+``utility="pdm_residual"`` the MLP's output is added to logit(PDM(sigmoid(q_hat_i))), the PDM score aggregated from
+the predicted factors as NAVSIM aggregates labels, so s_hat_i starts from the factors' verdict and the MLP learns
+what they miss.
 """
 
 from __future__ import annotations
@@ -17,6 +20,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from dawam.model.config import PDM_FACTOR_WEIGHTS, PDM_MULTIPLIER_FACTORS
 from dawam.model.layers import CrossBlock, SelfBlock, mlp
 
 # Ego-status normalisation (divide): vx, vy (m/s), ax, ay (m/s^2), yaw rate (rad/s).
@@ -49,15 +53,26 @@ class SceneContext(nn.Module):
 
 class TrajectoryScorer(nn.Module):
     def __init__(self, d: int, heads: int, mlp_ratio: float, depth: int, num_future_tokens: int,
-                 num_factors: int, imitation: bool = False) -> None:
+                 factors: tuple[str, ...], imitation: bool = False, utility: str = "mlp") -> None:
         super().__init__()
         self.type_embed = nn.Parameter(torch.randn(3, d) * 0.02)  # action, context, future
         self.future_pos = nn.Parameter(torch.randn(num_future_tokens, d) * 0.02)
         self.blocks = nn.ModuleList(SelfBlock(d, heads, mlp_ratio) for _ in range(depth))
         self.norm = nn.LayerNorm(d)
+        num_factors = len(factors)
         self.factor_head = nn.Linear(d, num_factors)
         self.imitation_head = nn.Linear(d, 1) if imitation else None
         self.utility_head = mlp([d + num_factors + int(imitation), d, 1])
+        self.pdm_prior = utility == "pdm_residual"
+        if self.pdm_prior:
+            self.register_buffer("multiplier_index", torch.tensor([factors.index(f) for f in PDM_MULTIPLIER_FACTORS]),
+                                 persistent=False)
+            self.register_buffer("weighted_index", torch.tensor([factors.index(f) for f in PDM_FACTOR_WEIGHTS]),
+                                 persistent=False)
+            w = torch.tensor(list(PDM_FACTOR_WEIGHTS.values()))
+            self.register_buffer("factor_weights", w / w.sum(), persistent=False)
+        elif utility != "mlp":
+            raise ValueError(f"unknown utility head {utility!r}")
 
     def forward(self, action: torch.Tensor, context: torch.Tensor, future: torch.Tensor | None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
@@ -79,4 +94,10 @@ class TrajectoryScorer(nn.Module):
             imitation = self.imitation_head(h).squeeze(-1)
             feats.append(torch.sigmoid(imitation)[..., None])
         utility = self.utility_head(torch.cat(feats, dim=-1)).squeeze(-1)
+        if self.pdm_prior:
+            probs = feats[1]
+            pdm = (probs[..., self.multiplier_index].prod(-1)
+                   * (probs[..., self.weighted_index] * self.factor_weights).sum(-1))
+            # clamped so a confident veto stays a finite logit (about -9.2) the residual can still outweigh
+            utility = utility + torch.logit(pdm.clamp(1e-4, 1.0 - 1e-4))
         return h, factor_logits, utility, imitation
