@@ -12,7 +12,7 @@ scoring). A 3 s untimed warm-up comes first (kernel loading, the core's clock). 
 one BLAS/OpenMP thread (robust on a shared machine), medians over ``--repeat`` runs; the stage split is measured in
 wall time inside ``score`` and scaled to the CPU total. ``--workers`` then labels a synthetic shard directory with
 the real label stage (``pipeline.stages.label.run_label``) inline and with 2 process workers (and the Ray backend
-on a local 2-CPU instance when ``import ray`` works) and reports the scaling.
+on a local 2-CPU instance, on fresh and then on warm workers, when ``import ray`` works) and reports the scaling.
 
 Options: ``--k 512,4096,16384 --repeat 5 --kinds straight,curve,intersection,av2 --av2 DIR --workers
 --workers-scenes 144 --workers-k 4096`` (the worker comparison needs enough shards that the workers' start-up --
@@ -345,12 +345,16 @@ def worker_scaling(num_scenes: int, k: int) -> None:
 
 def compare_workers(n: int, run: Callable[[int, dict], object]) -> None:
     """Time ``run(j, kwargs)`` (a stage run into its own output ``j``) inline, with 2 process workers and, when Ray is
-    installed, 2 Ray workers on a local 2-CPU instance; one line per run (:func:`_report_run`)."""
+    installed, 2 Ray workers on a local 2-CPU instance, twice: first on fresh Ray workers (each imports the stage's
+    modules, torch included for ``mine``, and loads the kernels in its first task: what one CLI stage run pays),
+    then on the same, warm workers (what every later stage of one Ray driver pays); one line per run
+    (:func:`_report_run`)."""
     runs = [("1 worker (inline)", {}), ("2 workers (process)", dict(workers=2))]
     try:
         import ray
 
-        runs.append(("2 workers (ray)", dict(workers=2, backend="ray")))
+        runs += [("2 workers (ray, fresh)", dict(workers=2, backend="ray")),
+                 ("2 workers (ray, warm)", dict(workers=2, backend="ray"))]
     except ImportError:
         ray = None
     base = None
@@ -389,7 +393,7 @@ def _report_run(label: str, j: int, n: int, wall: float, cpu: float, base: tuple
         note = f"  = {rate / (2 * base[0]):.0%} of 2x one worker"
         if not ray_run:
             note += f"; CPU {cpu:.2f} s = {base[1] / cpu:.0%} useful"
-    print(f"  {label:<22}{wall:8.2f} s  {rate:7.2f} scenes/s  (CPU {cpu:.2f} s){note}", flush=True)
+    print(f"  {label:<24}{wall:8.2f} s  {rate:7.2f} scenes/s  (CPU {cpu:.2f} s){note}", flush=True)
     return base
 
 
