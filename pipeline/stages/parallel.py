@@ -6,8 +6,9 @@ is reported as a failure for that unit only; the others proceed.
 Process workers are forked from the stage's process when it runs no other Python thread (Linux), so they start at
 once with every module, compiled kernel and per-process cache (e.g. the mining bank) the stage already loaded;
 spawned otherwise (``DAWAM_START_METHOD=spawn`` forces it), which costs each worker its imports (about 1 s for
-``mine``, which needs torch). Each worker runs torch on one intra-op thread, as PyTorch's DataLoader workers do:
-``--workers`` processes, not ``--workers`` x cores threads, and a forked child never enters the parent's OpenMP pool.
+``mine``, which needs torch). Each worker runs one BLAS, OpenMP and torch thread (torch's DataLoader workers do
+the same): ``--workers`` processes, not ``--workers`` x cores threads, and a forked child never enters the parent's
+OpenMP team.
 """
 
 from __future__ import annotations
@@ -79,8 +80,8 @@ def start_method() -> str:
 def _worker_init(parent_pid: int) -> None:
     """Pool-worker initializer: ask Linux to SIGKILL this worker when its parent dies (``prctl(PR_SET_PDEATHSIG)``),
     so a killed ``dawam-pipeline`` never leaves ``--workers`` processes running (elsewhere a watcher thread exits
-    the worker once the parent is gone); one torch thread per worker; make the worker's normal exit immediate
-    (:func:`_exit_now`; a forked worker leaves through ``os._exit`` anyway)."""
+    the worker once the parent is gone); one BLAS/OpenMP/torch thread per worker; make the worker's normal exit
+    immediate (:func:`_exit_now`; a forked worker leaves through ``os._exit`` anyway)."""
     import atexit
     import signal
 
