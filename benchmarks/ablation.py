@@ -25,6 +25,7 @@ evaluated on them: a held-out source no run trains on, reported separately.
 | scorer_plain, ego_add, imitation | the scorer without (the paper's inputs) / with only one of +ego, +imi | (ours) |
 | paper_rule | DA-WAM with the checkpoint selected by argmax ŝ (plan_prior_weight = 0) | (ours) |
 | pdm_utility (+ _paper_rule) | utility MLP as a residual on the predicted factors' PDM score | (ours) |
+| stage2_hinge | DA-WAM's checkpoint, scorer-only fine-tuning: top-8 safe/unsafe hinge, unsafe L_score x 4 | authors |
 
 Output (``OUT``, default ``DEMO_DIR/ablation``): ``runs/VARIANT/seed_S/`` (the run, and ``result.json`` with the
 per-scene PDMS of every rule and source: a (variant, seed) with a ``result.json`` is done, an interrupted training
@@ -105,8 +106,18 @@ UTILITY: dict[str, dict[str, Any]] = {
     "pdm_utility": {"model.scorer_utility": "pdm_residual"},
     "pdm_utility_paper_rule": {"model.scorer_utility": "pdm_residual", "model.plan_prior_weight": 0.0},
 }
-# run order: Table 3 first, then our own groups, then the candidate sweep
-GROUPS: tuple[dict[str, dict[str, Any]], ...] = (TABLE3, REGULARISED, SCORER, SELECTION, UTILITY, SWEEP)
+# The authors' optional second stage (docs/training.md; their code, not the paper): from DA-WAM's validation-best
+# checkpoint of the same seed ("@variant"), only the scorer is fine-tuned, with the safe-vs-unsafe hinge over the
+# predicted top 8 (weight 0.1), unsafe candidates' L_score x 4 and no L_pred, at a tenth of the learning rate, for a
+# quarter of the steps ("@steps_fraction"). It aims at argmax ŝ's failure: an unsafe candidate on top.
+STAGE2: dict[str, dict[str, Any]] = {
+    "stage2_hinge": {"init_from": f"@{REFERENCE}", "trainable": "scorer", "loss.rank_loss": "topk_hinge",
+                     "loss.lambda_rank": 0.1, "loss.unsafe_score_weight": 4.0, "loss.lambda_pred": 0.0,
+                     "optim.lr": 2e-4, "@steps_fraction": 0.25},
+}
+# run order: Table 3 first, then our own groups, then the candidate sweep; a variant that starts from another's
+# checkpoint runs after every other unit
+GROUPS: tuple[dict[str, dict[str, Any]], ...] = (TABLE3, REGULARISED, SCORER, SELECTION, UTILITY, SWEEP, STAGE2)
 VARIANTS: dict[str, dict[str, Any]] = {k: v for group in GROUPS for k, v in group.items()}
 LABELS = {
     "no_future": "no future", "shared_global": "shared global future", "current_latent": "current latent",
@@ -124,6 +135,7 @@ LABELS = {
     "paper_rule": "DA-WAM, checkpoint selected with argmax ŝ",
     "pdm_utility": "DA-WAM, utility = MLP residual on the factors' PDM score",
     "pdm_utility_paper_rule": "DA-WAM, PDM-residual utility, checkpoint selected with argmax ŝ",
+    "stage2_hinge": "DA-WAM + the authors' scorer-only second stage (top-8 hinge, unsafe x4)",
 }
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 
@@ -276,6 +288,12 @@ def _scene_pdms(model: Any, cfg: Any, vocab: np.ndarray, shards: Path, split: st
             for name in rules}
 
 
+def depends_on(variant: str) -> str:
+    """The variant whose checkpoint (same seed) ``variant`` starts from, or ""."""
+    ref = str(VARIANTS[variant].get("init_from", ""))
+    return ref[1:] if ref.startswith("@") else ""
+
+
 def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
     """Train (or resume) one (variant, seed) and evaluate it; writes ``result.json``. Runs in a worker process."""
     import torch
@@ -288,10 +306,18 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
     d = Path(a["demo_dir"])
     run_dir = Path(a["out"]) / "runs" / variant / f"seed_{seed}"
     result = run_dir / "result.json"
+    keys = dict(VARIANTS[variant])
+    fraction = keys.pop("@steps_fraction", 1.0)
+    ref = depends_on(variant)
+    if ref:
+        keys["init_from"] = str(Path(a["out"]) / "runs" / ref / f"seed_{seed}")
+        if not (Path(keys["init_from"]) / "manifest.json").exists():
+            raise RuntimeError(f"{variant} seed {seed}: starts from {ref} seed {seed}, which is not trained")
     sets = {"data.shards": str(d / "shards"), "data.vocab": a["vocab"], "data.labels": str(d / "labels"),
             "data.negatives": str(d / "negatives"), "out_dir": str(run_dir), "seed": seed,
-            "optim.max_steps": a["steps"], "val_every": a["val_every"], "log_every": 50,
-            "threads": a["threads"], "data.val_max_scenes": 0} | VARIANTS[variant]
+            "optim.max_steps": max(1, round(a["steps"] * fraction)),
+            "val_every": max(1, round(a["val_every"] * fraction)), "log_every": 50,
+            "threads": a["threads"], "data.val_max_scenes": 0} | keys
     cfg = tiny_cpu(**sets)
     check_run_config(run_dir, cfg)  # a finished or interrupted run of another recipe is never reused
     if result.exists():
@@ -313,7 +339,7 @@ def run_unit(variant: str, seed: int, a: dict[str, Any]) -> dict[str, Any]:
                "val": _scene_pdms(model, cfg, vocab, d / "shards", "val", rules)}
     if a.get("av2_shards"):
         sources["av2"] = _scene_pdms(model, cfg, vocab, Path(a["av2_shards"]), None, rules)
-    out = {"variant": variant, "seed": seed, "keys": VARIANTS[variant], "steps": a["steps"],
+    out = {"variant": variant, "seed": seed, "keys": VARIANTS[variant], "steps": sets["optim.max_steps"],
            "best": best, "train_s": round(train_s, 1), "eval_s": round(time.perf_counter() - t0 - train_s, 1),
            "sources": sources}
     atomic_write_json(result, out)
@@ -435,6 +461,7 @@ def main(argv: list[str] | None = None) -> None:
     bad = [v for v in variants if v not in VARIANTS]
     if bad:
         raise SystemExit(f"unknown variants {bad}; choose from {list(VARIANTS)}")
+    variants = list(dict.fromkeys([depends_on(v) for v in variants if depends_on(v)] + variants))
     out.mkdir(parents=True, exist_ok=True)
     av2_shards = None
     if str(args.av2) not in ("", ".") and args.av2.is_dir():
@@ -463,14 +490,16 @@ def main(argv: list[str] | None = None) -> None:
           f"{args.threads} thread(s) each -> {out}", flush=True)
     t0 = time.perf_counter()
     with ProcessPoolExecutor(max_workers=jobs, mp_context=get_context("spawn")) as ex:
-        futs = {ex.submit(run_unit, v, s, a): (v, s) for v, s in units}
-        for f in as_completed(futs):
-            v, s = futs[f]
-            r = f.result()
-            pd = {rule: r["sources"]["test"][rule]["mean"]["PDMS"] for rule in r["sources"]["test"]}
-            print(f"{v:<26} seed {s}: test PDMS " + ", ".join(f"{k} {x:.1f}" for k, x in pd.items())
-                  + f"  (train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s; {time.perf_counter() - t0:.0f} s "
-                  "so far)", flush=True)
+        # two waves: the variants that start from another's checkpoint wait for every other unit
+        for wave in ([u for u in units if not depends_on(u[0])], [u for u in units if depends_on(u[0])]):
+            futs = {ex.submit(run_unit, v, s, a): (v, s) for v, s in wave}
+            for f in as_completed(futs):
+                v, s = futs[f]
+                r = f.result()
+                pd = {rule: r["sources"]["test"][rule]["mean"]["PDMS"] for rule in r["sources"]["test"]}
+                print(f"{v:<26} seed {s}: test PDMS " + ", ".join(f"{k} {x:.1f}" for k, x in pd.items())
+                      + f"  (train {r['train_s']:.0f} s, eval {r['eval_s']:.0f} s; {time.perf_counter() - t0:.0f} s "
+                      "so far)", flush=True)
     print(write_report(out, args.bootstrap))
 
 

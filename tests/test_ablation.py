@@ -98,8 +98,13 @@ def test_variants_cover_table3_and_the_candidate_sweep(ablation):
     assert ablation.SWEEP["candidates_8"] == {"model.num_candidates": 8}
     from dawam.recipes import tiny_cpu
 
-    for keys in ablation.VARIANTS.values():  # every variant is a valid config of the tiny recipe
+    for name, keys in ablation.VARIANTS.items():  # every variant is a valid config of the tiny recipe
+        keys = {k: v for k, v in keys.items() if not k.startswith("@")}  # the runner's own markers
+        if ablation.depends_on(name):  # starts from another variant's checkpoint of the same seed
+            assert ablation.depends_on(name) in ablation.VARIANTS
+            keys["init_from"] = ""
         tiny_cpu(**keys)
+    assert ablation.depends_on("stage2_hinge") == "action_conditioned" and not ablation.depends_on("paper_rule")
     assert tiny_cpu().model.num_candidates == 32
 
 
