@@ -47,7 +47,7 @@ from dawam.dist import resolve_device
 from dawam.losses import LOSS_TERMS, compute_losses, match_expert
 from dawam.model.dawam import DAWAM
 from dawam.run import RUN_VOCAB
-from dawam_core.config import ConfigError, to_dict
+from dawam_core.config import ConfigError, from_dict, to_dict
 from dawam_core.io import (
     ArtifactError,
     atomic_write_bytes,
@@ -261,16 +261,6 @@ def config_changes(stored: dict[str, Any], current: dict[str, Any], prefix: str 
     return out
 
 
-def _fill_missing(stored: dict[str, Any], defaults: dict[str, Any]) -> dict[str, Any]:
-    out = dict(stored)
-    for k, v in defaults.items():
-        if k not in out:
-            out[k] = v
-        elif isinstance(v, dict) and isinstance(out[k], dict):
-            out[k] = _fill_missing(out[k], v)
-    return out
-
-
 def check_run_config(run_dir: Path, cfg: TrainConfig) -> None:
     """Refuse, in one line naming the keys, to continue (or reuse) ``run_dir`` when its ``config.json`` differs from
     ``cfg`` outside :data:`RESUMABLE_KEYS`; a run directory without one passes."""
@@ -278,12 +268,12 @@ def check_run_config(run_dir: Path, cfg: TrainConfig) -> None:
     if not stored_cfg.exists():
         return
     try:
-        stored = json.loads(stored_cfg.read_text())
-    except ValueError as e:
+        # read as a checkpoint's config is (from_dict): a key the file lacks was added after the run, and its default
+        # is the behaviour the run was trained with
+        stored = to_dict(from_dict(TrainConfig, json.loads(stored_cfg.read_text())))
+    except ValueError as e:  # not JSON, or a key or value TrainConfig rejects (ConfigError)
         raise ArtifactError(f"{stored_cfg}: not a readable run configuration ({e})") from None
-    # a key the run's config lacks was added after the run; its default is the behaviour the run was trained with
-    changes = config_changes(_fill_missing(stored, json.loads(json.dumps(to_dict(TrainConfig())))),
-                             json.loads(json.dumps(to_dict(cfg))))
+    changes = config_changes(json.loads(json.dumps(stored)), json.loads(json.dumps(to_dict(cfg))))
     if changes:
         more = f"; {len(changes) - 4} more" if len(changes) > 4 else ""
         raise ArtifactError(f"{stored_cfg}: the run was trained with another configuration ({'; '.join(changes[:4])}"

@@ -12,14 +12,11 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 from dawam_core.config import field_help
+from pipeline.pdm.labels import PDMS_V1_MULTIPLIERS, PDMS_V1_WEIGHTS
 
 DEFAULT_FACTORS: tuple[str, ...] = ("NC", "DAC", "EP", "TTC", "C")
 # Factors whose labels are continuous in [0, 1] (MSE); all others are binary-valued (BCE).
 DEFAULT_CONTINUOUS_FACTORS: tuple[str, ...] = ("EP",)
-# NAVSIM v1 PDM score from its factors (docs/pdm_labels.md): multipliers x weighted mean of the rest. The
-# "pdm_residual" utility head aggregates the predicted factor probabilities the same way.
-PDM_MULTIPLIER_FACTORS: tuple[str, ...] = ("NC", "DAC")
-PDM_FACTOR_WEIGHTS: dict[str, float] = {"EP": 5.0, "TTC": 5.0, "C": 2.0}
 
 FutureMode = Literal["none", "shared_global", "current_latent", "action_conditioned"]
 EncoderMode = Literal["frozen", "lora", "full"]
@@ -160,7 +157,7 @@ class ModelConfig:
                              "vit_image_patch_embed=True)")
         if self.encoder_features == "hierarchical" and self.encoder_version == "2.0":
             raise ValueError("encoder_features='hierarchical' needs encoder_version='2.1' (2.0 has one final norm)")
-        missing = (set(PDM_MULTIPLIER_FACTORS) | set(PDM_FACTOR_WEIGHTS)) - set(self.factors)
+        missing = (set(PDMS_V1_MULTIPLIERS) | set(PDMS_V1_WEIGHTS)) - set(self.factors)
         if self.scorer_utility == "pdm_residual" and missing:
             raise ValueError(f"scorer_utility='pdm_residual' aggregates the PDM score's factors; factors lack "
                              f"{sorted(missing)}")

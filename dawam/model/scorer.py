@@ -20,8 +20,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dawam.model.config import PDM_FACTOR_WEIGHTS, PDM_MULTIPLIER_FACTORS
 from dawam.model.layers import CrossBlock, SelfBlock, mlp
+from pipeline.pdm.labels import PDMS_V1_MULTIPLIERS, PDMS_V1_WEIGHTS
 
 # Ego-status normalisation (divide): vx, vy (m/s), ax, ay (m/s^2), yaw rate (rad/s).
 EGO_STATUS_SCALE: tuple[float, ...] = (10.0, 2.0, 3.0, 3.0, 0.5)
@@ -65,11 +65,11 @@ class TrajectoryScorer(nn.Module):
         self.utility_head = mlp([d + num_factors + int(imitation), d, 1])
         self.pdm_prior = utility == "pdm_residual"
         if self.pdm_prior:
-            self.register_buffer("multiplier_index", torch.tensor([factors.index(f) for f in PDM_MULTIPLIER_FACTORS]),
+            self.register_buffer("multiplier_index", torch.tensor([factors.index(f) for f in PDMS_V1_MULTIPLIERS]),
                                  persistent=False)
-            self.register_buffer("weighted_index", torch.tensor([factors.index(f) for f in PDM_FACTOR_WEIGHTS]),
+            self.register_buffer("weighted_index", torch.tensor([factors.index(f) for f in PDMS_V1_WEIGHTS]),
                                  persistent=False)
-            w = torch.tensor(list(PDM_FACTOR_WEIGHTS.values()))
+            w = torch.tensor(list(PDMS_V1_WEIGHTS.values()))
             self.register_buffer("factor_weights", w / w.sum(), persistent=False)
         elif utility != "mlp":
             raise ValueError(f"unknown utility head {utility!r}")
@@ -88,14 +88,14 @@ class TrajectoryScorer(nn.Module):
             x = blk(x)
         h = self.norm(x[:, :, 0])
         factor_logits = self.factor_head(h)
-        feats = [h, torch.sigmoid(factor_logits)]
+        probs = torch.sigmoid(factor_logits)
+        feats = [h, probs]
         imitation = None
         if self.imitation_head is not None:
             imitation = self.imitation_head(h).squeeze(-1)
             feats.append(torch.sigmoid(imitation)[..., None])
         utility = self.utility_head(torch.cat(feats, dim=-1)).squeeze(-1)
         if self.pdm_prior:
-            probs = feats[1]
             pdm = (probs[..., self.multiplier_index].prod(-1)
                    * (probs[..., self.weighted_index] * self.factor_weights).sum(-1))
             # clamped so a confident veto stays a finite logit (about -9.2) the residual can still outweigh

@@ -14,6 +14,7 @@ from pipeline.pdm.collision import FclNarrowphase, cluster_order, no_at_fault_co
 from pipeline.pdm.context import SceneContext
 from pipeline.pdm.geometry import EgoBoxes, boxes_intersect_polygon
 from pipeline.pdm.kernels import box_corner_points
+from pipeline.pdm.labels import PDMS_V1_WEIGHTS
 from pipeline.pdm.metrics import (
     comfort,
     driving_direction,
@@ -186,7 +187,8 @@ def aggregate(ctx: SceneContext, ev: dict, masked_ref: float) -> dict:
     masked = ev["progress_raw_m"] * mult
     ep = normalised_progress(ev["progress_raw_m"], masked, mult, masked_ref, ctx.mode)
     if ctx.mode == "v1":
-        pdms = ev["nc"] * ev["dac"] * (5 * ep + 5 * ev["ttc"] + 2 * ev["c"]) / 12.0
+        w = PDMS_V1_WEIGHTS
+        pdms = ev["nc"] * ev["dac"] * (w["EP"] * ep + w["TTC"] * ev["ttc"] + w["C"] * ev["c"]) / sum(w.values())
         epdms = pdms
     else:
         pdms = mult * (5 * ep + 5 * ev["ttc"] + 2 * ev["lk"] + 2 * ev["hc"]) / 14.0

@@ -77,6 +77,9 @@ LABELER_VERSION: Final[int] = 2
 REPORT_COLUMNS: Final[tuple[str, ...]] = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 PASS_FAIL_COLUMNS: Final[tuple[str, ...]] = ("NC", "DAC", "DDC", "TTC", "C")
 LABEL_COLUMNS: Final[tuple[str, ...]] = tuple(c.name for c in LabelCol)
+# NAVSIM v1.1's PDMS from its factors: the multipliers times the weighted mean of the others (docs/pdm_labels.md).
+PDMS_V1_MULTIPLIERS: Final[tuple[str, ...]] = ("NC", "DAC")
+PDMS_V1_WEIGHTS: Final[dict[str, float]] = {"EP": 5.0, "TTC": 5.0, "C": 2.0}
 
 # Legal values per column: a finite set for the discrete factors, None for continuous ones in [0, 1]. The v2 extras
 # (TLC, LK, HC) are NaN in v1 labels.
