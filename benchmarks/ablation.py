@@ -106,6 +106,28 @@ UTILITY: dict[str, dict[str, Any]] = {
     "pdm_utility": {"model.scorer_utility": "pdm_residual"},
     "pdm_utility_paper_rule": {"model.scorer_utility": "pdm_residual", "model.plan_prior_weight": 0.0},
 }
+# The scorer's utility head also sees the candidate's proposal log-probability (model.scorer_prior): the prior the
+# recipe adds with a fixed weight becomes an input whose weight the utility learns, so argmax ŝ can use it; and the
+# scorer with twice the blocks (argmax ŝ underfits NC and DAC on its own training scenes).
+PRIOR: dict[str, dict[str, Any]] = {
+    "scorer_prior": {"model.scorer_prior": True},
+    "scorer_prior_paper_rule": {"model.scorer_prior": True, "model.plan_prior_weight": 0.0},
+    "scorer_depth2": {"model.scorer_depth": 2},
+}
+# The proposal module also predicts every vocabulary entry's factors and PDMS (model.proposal_factors, Hydra-MDP's
+# per-metric heads), trained on the whole labelled vocabulary: argmax ŝ fails where the scene must be seen (a stopped
+# lead car, a curve's road edge), and these heads put 256 entries' labels per scene, not 40, into the scene encoding
+# and the context tokens the scorer shares.
+VOCAB: dict[str, dict[str, Any]] = {
+    "vocab_factors": {"model.proposal_factors": True},
+}
+# Validation, checkpoints and planning on an exponential moving average of the trained weights (Polyak averaging,
+# optim.weight_average): argmax ŝ's seed-to-seed and checkpoint-to-checkpoint spread is about three times the
+# prior-weighted rule's.
+AVERAGE: dict[str, dict[str, Any]] = {
+    "weight_average": {"optim.weight_average": 0.99},
+    "weight_average_paper_rule": {"optim.weight_average": 0.99, "model.plan_prior_weight": 0.0},
+}
 # The authors' optional second stage (docs/training.md; their code, not the paper): from DA-WAM's validation-best
 # checkpoint of the same seed ("@variant"), only the scorer is fine-tuned, with the safe-vs-unsafe hinge over the
 # predicted top 8 (weight 0.1), unsafe candidates' L_score x 4 and no L_pred, at a tenth of the learning rate, for a
@@ -117,7 +139,8 @@ STAGE2: dict[str, dict[str, Any]] = {
 }
 # run order: Table 3 first, then our own groups, then the candidate sweep; a variant that starts from another's
 # checkpoint runs after every other unit
-GROUPS: tuple[dict[str, dict[str, Any]], ...] = (TABLE3, REGULARISED, SCORER, SELECTION, UTILITY, SWEEP, STAGE2)
+GROUPS: tuple[dict[str, dict[str, Any]], ...] = (TABLE3, REGULARISED, SCORER, SELECTION, UTILITY, PRIOR, VOCAB,
+                                                 AVERAGE, SWEEP, STAGE2)
 VARIANTS: dict[str, dict[str, Any]] = {k: v for group in GROUPS for k, v in group.items()}
 LABELS = {
     "no_future": "no future", "shared_global": "shared global future", "current_latent": "current latent",
@@ -136,6 +159,12 @@ LABELS = {
     "pdm_utility": "DA-WAM, utility = MLP residual on the factors' PDM score",
     "pdm_utility_paper_rule": "DA-WAM, PDM-residual utility, checkpoint selected with argmax ŝ",
     "stage2_hinge": "DA-WAM + the authors' scorer-only second stage (top-8 hinge, unsafe x4)",
+    "scorer_prior": "DA-WAM, utility head sees the proposal log-probability",
+    "scorer_prior_paper_rule": "DA-WAM, utility sees the proposal log-probability, checkpoint selected with argmax ŝ",
+    "scorer_depth2": "DA-WAM, scorer with 2 blocks",
+    "vocab_factors": "DA-WAM + per-entry factor heads on the proposal module (whole vocabulary)",
+    "weight_average": "DA-WAM, weight average (EMA 0.99)",
+    "weight_average_paper_rule": "DA-WAM, weight average, checkpoint selected with argmax ŝ",
 }
 COLUMNS = ("NC", "DAC", "EP", "TTC", "C", "PDMS")
 

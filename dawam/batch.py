@@ -89,6 +89,7 @@ class TrainTargets:
         is_negative: (B, N) bool; True for mined hard negatives (never expert-matched).
         labels: (B, N, F + 1) float: F factor columns then PDMS (:class:`LabelCol` for the default factors).
         expert: (B, 8, 3) expert poses.
+        vocab_labels: (B, V, F + 1) every vocabulary entry's labels (for ``model.proposal_factors``), or None.
     """
 
     future_frame: torch.Tensor
@@ -97,6 +98,7 @@ class TrainTargets:
     is_negative: torch.Tensor
     labels: torch.Tensor
     expert: torch.Tensor
+    vocab_labels: torch.Tensor | None = None
 
     def to(self, device: torch.device | str, non_blocking: bool = False) -> TrainTargets:
         return _to(self, device, non_blocking)  # type: ignore[return-value]
@@ -122,3 +124,8 @@ class TrainTargets:
                    f"TrainTargets.labels: expected {num_factors} factor columns + PDMS, got {self.labels.shape[2]}")
         _check(tuple(self.expert.shape) == (b,) + tuple(self.candidates.shape[2:]),
                f"TrainTargets.expert: expected ({b}, T, 3), got {tuple(self.expert.shape)}")
+        if self.vocab_labels is not None:
+            _check(self.vocab_labels.ndim == 3 and self.vocab_labels.shape[0] == b
+                   and self.vocab_labels.shape[2] == self.labels.shape[2],
+                   f"TrainTargets.vocab_labels: expected ({b}, V, {self.labels.shape[2]}), got "
+                   f"{tuple(self.vocab_labels.shape)}")

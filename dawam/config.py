@@ -45,10 +45,16 @@ class OptimConfig:
     batch_size: int = field_help("scenes per step per process", default=8)
     grad_clip: float = field_help("global gradient-norm clip (0 = off)", default=1.0)
     betas: tuple[float, float] = field_help("AdamW betas", default=(0.9, 0.95))
+    weight_average: float = field_help(
+        "decay of an exponential moving average of the trained weights (Polyak averaging; after step n the decay is "
+        "min(weight_average, (1 + n) / (10 + n)), so early averages are not dominated by the initialisation); "
+        "validation, each checkpoint's model.pt and so eval/plan use the average; 0 = off", default=0.0)
 
     def __post_init__(self) -> None:
         if self.lr <= 0 or self.batch_size < 1:
             raise ValueError("lr must be > 0 and batch_size >= 1")
+        if not 0.0 <= self.weight_average < 1.0:
+            raise ValueError(f"weight_average must be in [0, 1), got {self.weight_average}")
         if self.max_steps <= 0 and self.epochs <= 0:
             raise ValueError("set max_steps > 0 or epochs > 0")
 

@@ -12,6 +12,9 @@
 * L_imitation (only when the scorer has an imitation head, ``model.scorer_imitation``): BCE of the imitation logit
   against exp(-ADE(τ_i, τ_exp) / T) over the same candidates as L_factor (hard negatives included: they are close to
   the expert by construction, and their low utility then has to come from the factors).
+* L_vocab_factor (only when the proposal module has label heads, ``model.proposal_factors``): L_factor's loss over
+  every vocabulary entry's predicted label columns, the factors and PDMS (continuous, MSE), against the vocabulary's
+  labels.
 * L_rank: pairwise logistic loss softplus(-(ŝ_i - ŝ_j)) over ordered pairs with s_i - s_j > rank_min_gap, pairs with
   a hard negative weighted ``hard_negative_pair_weight``; or the authors' safe-vs-unsafe top-k hinge.
 
@@ -69,10 +72,13 @@ class LossConfig:
     lambda_proposal: float = field_help("λ_proposal (proposal module imitation)", default=1.0)
     lambda_imitation: float = field_help("λ_imitation (the scorer's imitation head, when the model has one)",
                                          default=1.0)
+    lambda_vocab_factor: float = field_help(
+        "λ_vocab_factor (the proposal module's per-entry label heads, when the model has them)", default=1.0)
 
     def __post_init__(self) -> None:
         for name in ("lambda_pred", "lambda_factor", "lambda_score", "lambda_rank", "lambda_proposal",
-                     "lambda_imitation", "hard_negative_pair_weight", "unsafe_score_weight"):
+                     "lambda_imitation", "lambda_vocab_factor", "hard_negative_pair_weight",
+                     "unsafe_score_weight"):
             if getattr(self, name) < 0:
                 raise ValueError(f"{name} must be >= 0")
         if self.proposal_temperature_m <= 0 or self.imitation_temperature_m <= 0:
@@ -199,8 +205,9 @@ def topk_hinge_rank_loss(scores: torch.Tensor, unsafe: torch.Tensor, mask: torch
 
 
 # The weighted terms of the total, in the order they are summed, checked and reported (each has its ``lambda_<term>``
-# in LossConfig; "imitation" only when the model has the scorer's imitation head).
-LOSS_TERMS: tuple[str, ...] = ("pred", "factor", "score", "rank", "proposal", "imitation")
+# in LossConfig; "imitation" and "vocab_factor" only when the model has the scorer's imitation head or the proposal
+# module's label heads).
+LOSS_TERMS: tuple[str, ...] = ("pred", "factor", "score", "rank", "proposal", "imitation", "vocab_factor")
 
 
 def imitation_loss(logits: torch.Tensor, candidates: torch.Tensor, expert: torch.Tensor, mask: torch.Tensor,
@@ -237,7 +244,8 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
                    continuous_factors: tuple[str, ...] = ("EP",), expert_index: torch.Tensor | None = None,
                    vocabulary: torch.Tensor | None = None) -> dict[str, torch.Tensor]:
     """All loss terms from a ``ModelOutput``; returns {"total", "pred", "factor", "score", "rank", "proposal",
-    ("imitation" when the model has the scorer's imitation head),
+    ("imitation" when the model has the scorer's imitation head, "vocab_factor" when the proposal module has label
+    heads and the targets carry the vocabulary's labels),
     "factor_<name>"..., "matched_frac"} (diagnostics are detached)."""
     targets.validate(len(factors))
     scores, factor_logits = out.scores, out.factor_logits  # type: ignore[attr-defined]
@@ -289,6 +297,15 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
     if imi_logits is not None:  # only models with the head report the term
         terms["imitation"] = imitation_loss(imi_logits, targets.candidates, targets.expert, mask,
                                             cfg.imitation_temperature_m)
+
+    vocab_logits = getattr(out, "vocab_label_logits", None)
+    if vocab_logits is not None and targets.vocab_labels is not None:  # only models with the heads report the term
+        vl = targets.vocab_labels.float()
+        cont_v = torch.cat([cont, cont.new_ones(1)])  # PDMS is continuous
+        terms["vocab_factor"] = factor_loss(vocab_logits.float(), vl, torch.ones(vl.shape[:2], dtype=torch.bool,
+                                                                                 device=dev),
+                                            cont_v, torch.ones(f + 1, device=dev), cfg.nc_half,
+                                            cfg.target_smoothing)[0]
 
     terms["total"] = sum(getattr(cfg, f"lambda_{k}") * terms[k] for k in LOSS_TERMS if k in terms)
     for i, name in enumerate(factors):

@@ -15,6 +15,7 @@ the term.
 
 from __future__ import annotations
 
+import copy
 import json
 import math
 import random
@@ -46,6 +47,7 @@ from dawam.data import DataPaths, PlanningDataset
 from dawam.dist import resolve_device
 from dawam.losses import LOSS_TERMS, compute_losses, match_expert
 from dawam.model.dawam import DAWAM
+from dawam.model.ema import ema_pairs, ema_update_
 from dawam.run import RUN_VOCAB
 from dawam_core.config import ConfigError, from_dict, to_dict
 from dawam_core.io import (
@@ -90,14 +92,16 @@ class TrainForward(nn.Module):
                 raise ValueError("TrainForward: pass a training batch or TrainTargets")
             prop = m.propose(enc, m.cfg.num_candidates)
             targets = self._targets(prop.indices.detach(), batch)
-            logits = prop.logits
+            logits, label_logits = prop.logits, prop.label_logits
+        elif m.proposal is not None:
+            logits, label_logits = m.proposal.forward_with_labels(enc.context, enc.ego)
         else:
-            logits = m.proposal(enc.context, enc.ego) if m.proposal is not None else None
+            logits, label_logits = None, None
         i_exp = match_expert(targets.candidates, targets.expert, targets.candidate_valid, targets.is_negative,
                              cfg.loss.expert_match)
         out = m.score(enc, targets.candidates, targets.candidate_valid, future_frame=targets.future_frame,
                       expert_index=i_exp)
-        out.proposal_logits = logits
+        out.proposal_logits, out.vocab_label_logits = logits, label_logits
         return out, targets, i_exp
 
     def _targets(self, idx: torch.Tensor, batch: dict[str, torch.Tensor]) -> TrainTargets:
@@ -130,7 +134,7 @@ class TrainForward(nn.Module):
                 valid = torch.cat([valid, neg_valid], 1)
                 is_neg = torch.cat([is_neg, neg_valid], 1)
         return TrainTargets(future_frame=batch["future_frame"], candidates=cands, candidate_valid=valid,
-                            is_negative=is_neg, labels=labels, expert=expert)
+                            is_negative=is_neg, labels=labels, expert=expert, vocab_labels=batch["vocab_labels"])
 
     def _online_negatives(self, idx: torch.Tensor, vocab_labels: torch.Tensor
                           ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
@@ -332,6 +336,10 @@ class Trainer:
         if cfg.trainable == "scorer":
             self.model.requires_grad_(False)
             self.model.scorer.requires_grad_(True)
+        # the weight average (optim.weight_average) is a second copy that validation, checkpoints and inference use
+        self.averaged: DAWAM | None = None
+        if cfg.optim.weight_average > 0:
+            self.averaged = copy.deepcopy(self.model).requires_grad_(False)
         neigh = vocab_neighbours(self.vocab, cfg.online_neighbours) if cfg.negatives == "online" else None
         self.forward_module: nn.Module = TrainForward(self.model, cfg, neigh).to(self.device)
         if self.dist.enabled:
@@ -461,6 +469,9 @@ class Trainer:
         self.scheduler.step()
         self.step += 1
         momentum = self.model.after_optimizer_step(self.step)
+        if self.averaged is not None:
+            decay = min(self.cfg.optim.weight_average, (1 + self.step) / (10 + self.step))
+            ema_update_(*ema_pairs(self.model, self.averaged), decay)
         logs = {k: float(v.detach()) for k, v in terms.items()}
         logs["grad_norm"] = gnorm
         logs["lr"] = self.optimizer.param_groups[0]["lr"]
@@ -479,17 +490,29 @@ class Trainer:
 
         if self._val_contexts is None:
             self._val_contexts = ev.CONTEXT_CACHE if ev.CONTEXT_CACHE is not None else {}
-        self.model.eval()
-        res = evaluate(self.model, d.shards, d.val_split, self.vocab, image_hw=self.cfg.model.image_hw,
+        model = self.inference_model
+        model.eval()
+        res = evaluate(model, d.shards, d.val_split, self.vocab, image_hw=self.cfg.model.image_hw,
                        device=str(self.device), max_scenes=d.val_max_scenes or None, baselines=False,
                        context_cache=self._val_contexts)
         return {f"val_{k}": v for k, v in res.table["dawam"].items()}
+
+    @property
+    def inference_model(self) -> DAWAM:
+        """What validation, ``model.pt`` and so eval/plan use: the weight average when on, else the model."""
+        if self.averaged is None:
+            return self.model
+        # the EMA target encoder is not averaged (it is an average already); keep the averaged copy's in step with it
+        if self.averaged.target_encoder is not None:
+            self.averaged.target_encoder.load_state_dict(self.model.target_encoder.state_dict())
+        return self.averaged
 
     # -- state ------------------------------------------------------------------------------------------------------
     def train_state(self) -> dict[str, Any]:
         np_state = np.random.get_state()
         py_state = random.getstate()
-        return {
+        online = {} if self.averaged is None else {"online_model": self.model.state_dict()}
+        return online | {
             "optimizer": self.optimizer.state_dict(),
             "scheduler": self.scheduler.state_dict(),
             "step": self.step, "epoch": self.epoch, "batch_in_epoch": self.batch_in_epoch,
@@ -525,7 +548,7 @@ class Trainer:
                 "vocab": RUN_VOCAB, "vocab_sha256": self.vocab_sha256, "vocab_source": self.cfg.data.vocab,
                 "vocab_shape": list(self.vocab.shape)}
         protect = (step_dir(self.run_dir, self.best_step),) if self.best_step is not None else ()
-        path = save_checkpoint(self.run_dir, self.step, self.model.state_dict(), self.train_state(), meta,
+        path = save_checkpoint(self.run_dir, self.step, self.inference_model.state_dict(), self.train_state(), meta,
                                keep_last=self.cfg.keep_last, protect=protect)
         self._saved_step = self.step
         return path
@@ -542,6 +565,12 @@ class Trainer:
             raise ArtifactError(f"{path}: the run was trained with another vocabulary (sha256 {want[:12]}…, kept as "
                                 f"{self.run_dir / RUN_VOCAB}); data.vocab {self.cfg.data.vocab} has sha256 "
                                 f"{self.vocab_sha256[:12]}…: resume with the run's vocabulary or use another --out")
+        if self.averaged is not None:
+            if "online_model" not in train_state:
+                raise ArtifactError(f"{path}: optim.pt has no online_model (the weights as trained, which "
+                                    "optim.weight_average keeps beside the average in model.pt)")
+            self.averaged.load_state_dict(model_state)
+            model_state = train_state["online_model"]
         self.model.load_state_dict(model_state)
         self.load_train_state(train_state)
         self._continuing = True

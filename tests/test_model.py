@@ -472,8 +472,77 @@ def test_pdm_residual_utility_is_the_factors_pdm_score_plus_the_mlp():
         tiny_model_config(scorer_utility="pdm_residual", factors=("NC", "DAC", "EP"), continuous_factors=("EP",))
 
 
+def test_scorer_prior_feeds_the_proposal_log_probability_to_the_utility_without_training_the_proposal():
+    cfg = tiny_model_config(scorer_prior=True)
+    vocab, inp, tt = make_batch(cfg)
+    model = DAWAM(cfg, vocab)
+    with torch.no_grad():
+        enc = model.encode(inp)
+        prop = model.propose(enc, 8)
+        # a vocabulary entry gets its log-softmax value; a trajectory's value does not depend on its neighbours
+        lp = model.proposal.log_prob(enc.context, enc.ego, prop.candidates)
+        torch.testing.assert_close(lp, torch.gather(torch.log_softmax(prop.logits, -1), 1, prop.indices))
+        alone = model.proposal.log_prob(enc.context, enc.ego, tt.candidates[:, :1])
+        torch.testing.assert_close(alone, model.proposal.log_prob(enc.context, enc.ego, tt.candidates)[:, :1])
+    assert model.scorer.utility_head[0].in_features == cfg.d_model + len(cfg.factors) + 1
+    # the utility head sees it: changing the prior input changes s_hat and nothing else
+    with torch.no_grad():
+        action, pose_tokens = model.traj_encoder(tt.candidates)
+        fut, _ = model._futures(enc, action, pose_tokens, None, False)
+        zeros = torch.zeros(tt.candidates.shape[:2])
+        _, f0, s0, _ = model.scorer(action, enc.context, fut, zeros)
+        _, f1, s1, _ = model.scorer(action, enc.context, fut, zeros - 1.0)
+    assert torch.equal(f0, f1) and not torch.allclose(s0, s1)
+    # no gradient reaches the proposal module through the scorer (only the imitation loss trains it)
+    model.zero_grad(set_to_none=True)
+    model.score(model.encode(inp), tt.candidates, with_target=False).scores.sum().backward()
+    assert all(p.grad is None for p in model.proposal.parameters())
+    assert model.scorer.utility_head[0].weight.grad.abs().sum() > 0
+    # hard negatives off the vocabulary are scored too, and a full training step runs
+    out, losses = training_step(model, inp, tt, LossConfig())
+    losses["total"].backward()
+    assert torch.isfinite(out.scores).all()
+    with pytest.raises(ValueError, match="needs the proposal module"):
+        DAWAM(cfg, None)
+
+
+def test_proposal_factors_supervise_every_vocabulary_entry_and_leave_planning_alone():
+    cfg = tiny_model_config(proposal_factors=True)
+    vocab, inp, tt = make_batch(cfg)
+    g = torch.Generator().manual_seed(1)
+    vocab_labels = torch.rand(2, vocab.shape[0], 6, generator=g).round()
+    vocab_labels[..., 2] = torch.rand(2, vocab.shape[0], generator=g)
+    vocab_labels[..., 5] = torch.rand(2, vocab.shape[0], generator=g)
+    tt_v = dataclasses.replace(tt, vocab_labels=vocab_labels)
+    model = DAWAM(cfg, vocab)
+    out, losses = training_step(model, inp, tt_v, LossConfig())
+    assert out.vocab_label_logits.shape == (2, vocab.shape[0], 6)
+    # the term is L_factor's loss over the vocabulary: BCE on binary columns, MSE on the sigmoid for EP and PDMS
+    t, z = vocab_labels, out.vocab_label_logits.detach()
+    bce = torch.nn.functional.binary_cross_entropy_with_logits(z, t, reduction="none")
+    mse = (torch.sigmoid(z) - t).square()
+    continuous = torch.tensor([False, False, True, False, False, True])
+    want = torch.where(continuous, mse, bce).mean(dim=(0, 1)).sum()
+    torch.testing.assert_close(losses["vocab_factor"].detach(), want)
+    losses["total"].backward()
+    assert model.proposal.label_head.weight.grad.abs().sum() > 0
+    assert model.context.queries.grad.abs().sum() > 0  # it reaches the context tokens the scorer shares
+    # without vocabulary labels, or without the heads, there is no such term
+    assert "vocab_factor" not in training_step(model, inp, tt, LossConfig())[1]
+    plain = DAWAM(tiny_model_config(), vocab)
+    assert "vocab_factor" not in training_step(plain, inp, tt_v, LossConfig())[1]
+    # planning is untouched: same candidates and choice as the model's plain proposals
+    model.eval()
+    plan = model.plan(inp)
+    assert torch.equal(plan.candidates, model.propose(inp).candidates)
+    bad = dataclasses.replace(tt, vocab_labels=vocab_labels[..., :5])
+    with pytest.raises(ValueError, match="vocab_labels"):
+        bad.validate(5)
+
+
 @pytest.mark.parametrize("tokens", ["dense", "compact"])
 def test_pred_loss_gradient_reaches_only_expert_matched_candidate(tokens):
+
     cfg = tiny_model_config(future_tokens=tokens)
     vocab, inp, tt = make_batch(cfg, b=3, n=6)
     model = DAWAM(cfg, vocab)

@@ -6,8 +6,11 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
+from dawam.checkpoint import load_checkpoint, resolve
 from dawam.recipes import tiny_cpu
+from dawam.run import load_run
 from dawam.trainer import Trainer
 
 
@@ -45,6 +48,36 @@ def test_resume_gives_identical_losses(data_dir, tmp_path):
     np.testing.assert_allclose(a, b, rtol=0, atol=0)
     assert (tmp_path / "full" / "best.json").exists()
     assert (tmp_path / "full" / "manifest.json").exists()
+
+
+def test_weight_average_is_what_validation_and_checkpoints_use_and_resumes_identically(data_dir, tmp_path):
+    kw = {"optim.weight_average": 0.9, "val_every": 3}
+    full = Trainer(_cfg(data_dir, tmp_path / "full", **kw))
+    full.fit()
+    # model.pt holds the average, optim.pt the weights as trained; they differ
+    state, train_state, _ = load_checkpoint(resolve(tmp_path / "full", "latest"))
+    name = "scorer.utility_head.0.weight"
+    assert torch.equal(train_state["online_model"][name], full.model.state_dict()[name])
+    assert torch.equal(state[name], full.averaged.state_dict()[name])
+    assert not torch.allclose(state[name], train_state["online_model"][name])
+    model, _, _ = load_run(tmp_path / "full", "latest")  # eval and plan load the average
+    assert torch.equal(model.state_dict()[name], state[name])
+    # an interrupted run resumes both copies: same metrics (validation scored the average), same average
+    part = Trainer(_cfg(data_dir, tmp_path / "part", **kw))
+    part.fit(stop_at_step=4)
+    again = Trainer(_cfg(data_dir, tmp_path / "part", **kw))
+    assert again.resume() and again.step == 4
+    again.fit()
+    assert (tmp_path / "full" / "metrics.jsonl").read_bytes() == (tmp_path / "part" / "metrics.jsonl").read_bytes()
+    assert all(torch.equal(v, state[k]) for k, v in again.averaged.state_dict().items())
+    # one more step: a <- d a + (1 - d) w with d = min(0.9, (1 + n) / (10 + n))
+    before = full.averaged.state_dict()[name].clone()
+    full.max_steps += 1
+    full.fit()
+    d = min(0.9, (1 + full.step) / (10 + full.step))
+    torch.testing.assert_close(full.averaged.state_dict()[name], d * before + (1 - d) * full.model.state_dict()[name])
+    with pytest.raises(ValueError, match="weight_average"):
+        _cfg(data_dir, tmp_path / "bad", **{"optim.weight_average": 1.0})
 
 
 def test_training_reduces_loss(data_dir, tmp_path):

@@ -117,6 +117,10 @@ class ModelConfig:
         "utility head: an MLP on [h_i ; sigmoid(q_hat_i)] (paper), or that MLP as a residual on the logit of the "
         "PDM score aggregated from the predicted factors (NC x DAC x (5 EP + 5 TTC + 2 C) / 12), so a candidate "
         "predicted unsafe is vetoed unless h_i argues otherwise", default="mlp")
+    scorer_prior: bool = field_help(
+        "scorer: the candidate's proposal log-probability (detached, / log V) joins the utility head's input, so "
+        "s_hat_i learns how far to trust the imitation prior instead of plan_prior_weight fixing it (needs a "
+        "vocabulary; any candidate, hard negatives too, is scored by the proposal module)", default=False)
     factors: tuple[str, ...] = field_help("factor heads, in label-column order", default=DEFAULT_FACTORS)
     continuous_factors: tuple[str, ...] = field_help("factors trained with MSE (others BCE)",
                                                      default=DEFAULT_CONTINUOUS_FACTORS)
@@ -127,6 +131,11 @@ class ModelConfig:
     # --- proposals ---
     num_candidates: int = field_help("top-N vocabulary entries kept as candidates (1..64)", default=32)
     proposal_depth: int = field_help("cross-attention blocks of the proposal scorer", default=1)
+    proposal_factors: bool = field_help(
+        "the proposal module also predicts every vocabulary entry's factors and PDMS from its query features "
+        "(Hydra-MDP's per-metric heads), trained on the whole labelled vocabulary (loss.lambda_vocab_factor): more "
+        "label signal for the scene encoding and context tokens the scorer shares; candidates and plan unchanged",
+        default=False)
     plan_prior_weight: float = field_help(
         "inference: pick argmax s_hat_i + w * log p_proposal(i) over proposed candidates; 0 = the paper's argmax "
         "s_hat_i. A Hydra-style imitation prior that helps small models whose scorer overfits", default=0.0)

@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import copy
 import dataclasses
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -61,11 +62,13 @@ class SceneEncoding:
 
 @dataclass
 class Proposals:
-    """indices (B, k) into the vocabulary (best first); candidates (B, k, T, 3); logits (B, V)."""
+    """indices (B, k) into the vocabulary (best first); candidates (B, k, T, 3); logits (B, V); label_logits
+    (B, V, F + 1) every entry's predicted label columns (``proposal_factors``), else None."""
 
     indices: torch.Tensor
     candidates: torch.Tensor
     logits: torch.Tensor
+    label_logits: torch.Tensor | None = None
 
 
 @dataclass
@@ -83,6 +86,8 @@ class ModelOutput:
         target_future: (B, M, Dt) layer-normed target Z_{t+0.5 s} (training only), or None.
         proposal_logits: (B, V) vocabulary logits (when the model has a vocabulary).
         imitation_logits: (B, N) the scorer's imitation logits (``scorer_imitation``), else None.
+        vocab_label_logits: (B, V, F + 1) the proposal module's label logits of every vocabulary entry
+            (``proposal_factors``; training), else None.
     """
 
     scores: torch.Tensor
@@ -94,6 +99,7 @@ class ModelOutput:
     target_future: torch.Tensor | None = None
     proposal_logits: torch.Tensor | None = None
     imitation_logits: torch.Tensor | None = None
+    vocab_label_logits: torch.Tensor | None = None
 
     @property
     def factor_probs(self) -> torch.Tensor:
@@ -204,10 +210,14 @@ class DAWAM(nn.Module):
             self.current_queries = nn.Parameter(torch.randn(cfg.num_poses, d) * 0.02)
             self.current_pool = CrossBlock(d, heads, ratio)
         self.scorer = TrajectoryScorer(d, heads, ratio, cfg.scorer_depth, cfg.num_future_tokens, cfg.factors,
-                                       imitation=cfg.scorer_imitation, utility=cfg.scorer_utility)
+                                       imitation=cfg.scorer_imitation, utility=cfg.scorer_utility,
+                                       prior=cfg.scorer_prior)
         vocab = _as_vocab(vocabulary)
+        if cfg.scorer_prior and vocab is None:
+            raise ValueError("model.scorer_prior needs the proposal module, i.e. a vocabulary")
         self.proposal = (ProposalHead(vocab, d, heads, ratio, cfg.proposal_depth, cfg.traj_x_scale_m,
-                                      cfg.traj_y_scale_m) if vocab is not None else None)
+                                      cfg.traj_y_scale_m, len(cfg.factors) + 1 if cfg.proposal_factors else 0)
+                         if vocab is not None else None)
 
     # ------------------------------------------------------------------ encoders
     def _normalise(self, x_bcthw: torch.Tensor) -> torch.Tensor:
@@ -262,9 +272,9 @@ class DAWAM(nn.Module):
             raise RuntimeError("DAWAM was built without a vocabulary; pass vocabulary= to use proposals")
         if isinstance(enc, ModelInput):
             enc = self.encode(enc)
-        logits = self.proposal(enc.context, enc.ego)
+        logits, label_logits = self.proposal.forward_with_labels(enc.context, enc.ego)
         idx, cand = self.proposal.top_k(logits, k or self.cfg.num_candidates)
-        return Proposals(indices=idx, candidates=cand, logits=logits)
+        return Proposals(indices=idx, candidates=cand, logits=logits, label_logits=label_logits)
 
     def _futures(self, enc: SceneEncoding, action: torch.Tensor, pose_tokens: torch.Tensor,
                  expert_index: torch.Tensor | None, want_target: bool
@@ -315,7 +325,12 @@ class DAWAM(nn.Module):
         action, pose_tokens = self.traj_encoder(candidates.to(self.scene_pos.dtype))
         fut, pred_target = self._futures(enc, action, pose_tokens, expert_index, train_target)
         query = action + enc.ego[:, None] if self.cfg.scorer_ego == "add" else action
-        _, factor_logits, scores, imitation = self.scorer(query, enc.context, fut)
+        log_prior = None
+        if self.cfg.scorer_prior:  # an input, not a path for gradients: only imitation trains the proposal module
+            with torch.no_grad():
+                log_prior = self.proposal.log_prob(enc.context, enc.ego, candidates.to(self.scene_pos.dtype))
+                log_prior = log_prior / math.log(max(self.proposal.vocab_size, 2))
+        _, factor_logits, scores, imitation = self.scorer(query, enc.context, fut, log_prior)
         target = self.target_features(future_frame, enc.frames) if train_target else None
         return ModelOutput(scores=scores, factor_logits=factor_logits, action_queries=action,
                            scene_latent=enc.scene,
@@ -330,7 +345,7 @@ class DAWAM(nn.Module):
         out = self.score(enc, candidates, candidate_valid, future_frame=future_frame, expert_index=expert_index,
                          with_target=with_target)
         if with_proposals and self.proposal is not None:
-            out.proposal_logits = self.proposal(enc.context, enc.ego)
+            out.proposal_logits, out.vocab_label_logits = self.proposal.forward_with_labels(enc.context, enc.ego)
         return out
 
     @torch.no_grad()

@@ -12,7 +12,8 @@ With ``imitation`` one more linear head gives an imitation logit (the candidate'
 by :func:`dawam.losses.imitation_loss`) whose sigmoid joins the utility head's input. With
 ``utility="pdm_residual"`` the MLP's output is added to logit(PDM(sigmoid(q_hat_i))), the PDM score aggregated from
 the predicted factors as NAVSIM aggregates labels, so s_hat_i starts from the factors' verdict and the MLP learns
-what they miss.
+what they miss. With ``prior`` the candidate's proposal log-probability / log V (given, detached) joins the utility
+head's input too, so the utility learns how far to trust the imitation prior.
 """
 
 from __future__ import annotations
@@ -53,7 +54,8 @@ class SceneContext(nn.Module):
 
 class TrajectoryScorer(nn.Module):
     def __init__(self, d: int, heads: int, mlp_ratio: float, depth: int, num_future_tokens: int,
-                 factors: tuple[str, ...], imitation: bool = False, utility: str = "mlp") -> None:
+                 factors: tuple[str, ...], imitation: bool = False, utility: str = "mlp", prior: bool = False
+                 ) -> None:
         super().__init__()
         self.type_embed = nn.Parameter(torch.randn(3, d) * 0.02)  # action, context, future
         self.future_pos = nn.Parameter(torch.randn(num_future_tokens, d) * 0.02)
@@ -62,7 +64,8 @@ class TrajectoryScorer(nn.Module):
         num_factors = len(factors)
         self.factor_head = nn.Linear(d, num_factors)
         self.imitation_head = nn.Linear(d, 1) if imitation else None
-        self.utility_head = mlp([d + num_factors + int(imitation), d, 1])
+        self.prior = prior
+        self.utility_head = mlp([d + num_factors + int(imitation) + int(prior), d, 1])
         self.pdm_prior = utility == "pdm_residual"
         if self.pdm_prior:
             self.register_buffer("multiplier_index", torch.tensor([factors.index(f) for f in PDMS_V1_MULTIPLIERS]),
@@ -74,10 +77,14 @@ class TrajectoryScorer(nn.Module):
         elif utility != "mlp":
             raise ValueError(f"unknown utility head {utility!r}")
 
-    def forward(self, action: torch.Tensor, context: torch.Tensor, future: torch.Tensor | None
+    def forward(self, action: torch.Tensor, context: torch.Tensor, future: torch.Tensor | None,
+                log_prior: torch.Tensor | None = None
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor | None]:
-        """action (B, N, d), context (B, C, d), future (B, N, Mf, d) or None ->
+        """action (B, N, d), context (B, C, d), future (B, N, Mf, d) or None, log_prior (B, N) (with ``prior``:
+        the proposal log-probability already divided by log V) ->
         h (B, N, d), factor logits (B, N, F), utility logits (B, N), imitation logits (B, N) or None."""
+        if self.prior != (log_prior is not None):
+            raise ValueError("TrajectoryScorer: log_prior must be given exactly when the scorer was built with prior")
         b, n, d = action.shape
         parts = [(action + self.type_embed[0])[:, :, None],
                  (context + self.type_embed[1])[:, None].expand(b, n, -1, -1)]
@@ -94,6 +101,8 @@ class TrajectoryScorer(nn.Module):
         if self.imitation_head is not None:
             imitation = self.imitation_head(h).squeeze(-1)
             feats.append(torch.sigmoid(imitation)[..., None])
+        if log_prior is not None:
+            feats.append(log_prior.to(h.dtype)[..., None])
         utility = self.utility_head(torch.cat(feats, dim=-1)).squeeze(-1)
         if self.pdm_prior:
             pdm = (probs[..., self.multiplier_index].prod(-1)
