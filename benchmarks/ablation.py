@@ -25,6 +25,10 @@ evaluated on them: a held-out source no run trains on, reported separately.
 | scorer_plain, ego_add, imitation | the scorer without (the paper's inputs) / with only one of +ego, +imi | (ours) |
 | paper_rule | DA-WAM with the checkpoint selected by argmax ŝ (plan_prior_weight = 0) | (ours) |
 | pdm_utility (+ _paper_rule) | utility MLP as a residual on the predicted factors' PDM score | (ours) |
+| scorer_prior (+ _paper_rule) | the utility head also sees the proposal log-probability (model.scorer_prior) | (ours) |
+| scorer_depth2 | model.scorer_depth = 2 | (ours) |
+| vocab_factors | per-entry factor heads on the proposal module, whole vocabulary (model.proposal_factors) | (ours) |
+| weight_average (+ _paper_rule) | validation, checkpoints and planning on an EMA 0.99 of the weights | (ours) |
 | stage2_hinge | DA-WAM's checkpoint, scorer-only fine-tuning: top-8 safe/unsafe hinge, unsafe L_score x 4 | authors |
 
 Output (``OUT``, default ``DEMO_DIR/ablation``): ``runs/VARIANT/seed_S/`` (the run, and ``result.json`` with the

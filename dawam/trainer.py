@@ -490,16 +490,16 @@ class Trainer:
 
         if self._val_contexts is None:
             self._val_contexts = ev.CONTEXT_CACHE if ev.CONTEXT_CACHE is not None else {}
-        model = self.inference_model
+        model = self.inference_model()
         model.eval()
         res = evaluate(model, d.shards, d.val_split, self.vocab, image_hw=self.cfg.model.image_hw,
                        device=str(self.device), max_scenes=d.val_max_scenes or None, baselines=False,
                        context_cache=self._val_contexts)
         return {f"val_{k}": v for k, v in res.table["dawam"].items()}
 
-    @property
     def inference_model(self) -> DAWAM:
-        """What validation, ``model.pt`` and so eval/plan use: the weight average when on, else the model."""
+        """What validation, ``model.pt`` and so eval/plan use: the weight average when on (its target encoder
+        synced first), else the model."""
         if self.averaged is None:
             return self.model
         # the EMA target encoder is not averaged (it is an average already); keep the averaged copy's in step with it
@@ -548,7 +548,7 @@ class Trainer:
                 "vocab": RUN_VOCAB, "vocab_sha256": self.vocab_sha256, "vocab_source": self.cfg.data.vocab,
                 "vocab_shape": list(self.vocab.shape)}
         protect = (step_dir(self.run_dir, self.best_step),) if self.best_step is not None else ()
-        path = save_checkpoint(self.run_dir, self.step, self.inference_model.state_dict(), self.train_state(), meta,
+        path = save_checkpoint(self.run_dir, self.step, self.inference_model().state_dict(), self.train_state(), meta,
                                keep_last=self.cfg.keep_last, protect=protect)
         self._saved_step = self.step
         return path
