@@ -531,10 +531,12 @@ def test_proposal_factors_supervise_every_vocabulary_entry_and_leave_planning_al
     assert "vocab_factor" not in training_step(model, inp, tt, LossConfig())[1]
     plain = DAWAM(tiny_model_config(), vocab)
     assert "vocab_factor" not in training_step(plain, inp, tt_v, LossConfig())[1]
-    # planning is untouched: same candidates and choice as the model's plain proposals
-    model.eval()
-    plan = model.plan(inp)
-    assert torch.equal(plan.candidates, model.propose(inp).candidates)
+    # planning is untouched: the same weights without the label head plan the same candidates, scores and choice
+    state = {k: v for k, v in model.state_dict().items() if not k.startswith("proposal.label_head.")}
+    plain.load_state_dict(state)
+    plan, plain_plan = model.eval().plan(inp), plain.eval().plan(inp)
+    assert torch.equal(plan.candidates, plain_plan.candidates) and torch.equal(plan.scores, plain_plan.scores)
+    assert torch.equal(plan.index, plain_plan.index)
     bad = dataclasses.replace(tt, vocab_labels=vocab_labels[..., :5])
     with pytest.raises(ValueError, match="vocab_labels"):
         bad.validate(5)
@@ -542,7 +544,6 @@ def test_proposal_factors_supervise_every_vocabulary_entry_and_leave_planning_al
 
 @pytest.mark.parametrize("tokens", ["dense", "compact"])
 def test_pred_loss_gradient_reaches_only_expert_matched_candidate(tokens):
-
     cfg = tiny_model_config(future_tokens=tokens)
     vocab, inp, tt = make_batch(cfg, b=3, n=6)
     model = DAWAM(cfg, vocab)

@@ -64,7 +64,7 @@ class TrajectoryScorer(nn.Module):
         num_factors = len(factors)
         self.factor_head = nn.Linear(d, num_factors)
         self.imitation_head = nn.Linear(d, 1) if imitation else None
-        self.prior = prior
+        self.takes_log_prior = prior
         self.utility_head = mlp([d + num_factors + int(imitation) + int(prior), d, 1])
         self.pdm_prior = utility == "pdm_residual"
         if self.pdm_prior:
@@ -83,7 +83,7 @@ class TrajectoryScorer(nn.Module):
         """action (B, N, d), context (B, C, d), future (B, N, Mf, d) or None, log_prior (B, N) (with ``prior``:
         the proposal log-probability already divided by log V) ->
         h (B, N, d), factor logits (B, N, F), utility logits (B, N), imitation logits (B, N) or None."""
-        if self.prior != (log_prior is not None):
+        if self.takes_log_prior != (log_prior is not None):
             raise ValueError("TrajectoryScorer: log_prior must be given exactly when the scorer was built with prior")
         b, n, d = action.shape
         parts = [(action + self.type_embed[0])[:, :, None],
