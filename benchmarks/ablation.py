@@ -484,7 +484,11 @@ def main(argv: list[str] | None = None) -> None:
     if args.report_only:
         print(write_report(out, args.bootstrap))
         return
-    vocab = str(sorted((d / "bank").glob("vocab_*.npy"))[0])
+    vocabs = sorted((d / "bank").glob("vocab_*.npy"))
+    if not vocabs:
+        raise SystemExit(f"ablation: {d / 'bank'} holds no vocab_*.npy; --demo-dir must be a `dawam demo` output "
+                         "(shards, bank, labels, negatives)")
+    vocab = str(vocabs[0])
     if args.variants == "all":
         variants = list(VARIANTS)
     elif args.variants == "table3":
@@ -497,6 +501,9 @@ def main(argv: list[str] | None = None) -> None:
     variants = list(dict.fromkeys([depends_on(v) for v in variants if depends_on(v)] + variants))
     out.mkdir(parents=True, exist_ok=True)
     av2_shards = None
+    if str(args.av2) not in ("", ".") and not args.av2.is_dir():  # the default lies beside the checkout
+        print(f"ablation: no Argoverse 2 logs at {args.av2}: no av2 source (--av2 DIR adds one, --av2 '' silences "
+              "this)", file=sys.stderr)
     if str(args.av2) not in ("", ".") and args.av2.is_dir():
         av2_shards = prepare_av2(args.av2, out / "av2", vocab)
     from dawam_core.io import atomic_write_json
