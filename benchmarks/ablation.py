@@ -501,11 +501,12 @@ def main(argv: list[str] | None = None) -> None:
     variants = list(dict.fromkeys([depends_on(v) for v in variants if depends_on(v)] + variants))
     out.mkdir(parents=True, exist_ok=True)
     av2_shards = None
-    if str(args.av2) not in ("", ".") and not args.av2.is_dir():  # the default lies beside the checkout
-        print(f"ablation: no Argoverse 2 logs at {args.av2}: no av2 source (--av2 DIR adds one, --av2 '' silences "
-              "this)", file=sys.stderr)
-    if str(args.av2) not in ("", ".") and args.av2.is_dir():
-        av2_shards = prepare_av2(args.av2, out / "av2", vocab)
+    if str(args.av2) not in ("", "."):
+        if args.av2.is_dir():
+            av2_shards = prepare_av2(args.av2, out / "av2", vocab)
+        else:  # the default lies beside the checkout
+            print(f"ablation: no Argoverse 2 logs at {args.av2}: no av2 source (--av2 DIR adds one, --av2 '' "
+                  "silences this)", file=sys.stderr)
     from dawam_core.io import atomic_write_json
 
     base_path = out / "baselines.json"

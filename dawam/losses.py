@@ -301,11 +301,10 @@ def compute_losses(out: object, targets: TrainTargets, cfg: LossConfig, factors:
     vocab_logits = getattr(out, "vocab_label_logits", None)
     if vocab_logits is not None and targets.vocab_labels is not None:  # only models with the heads report the term
         vl = targets.vocab_labels.float()
-        cont_v = torch.cat([cont, cont.new_ones(1)])  # PDMS is continuous
-        terms["vocab_factor"] = factor_loss(vocab_logits.float(), vl, torch.ones(vl.shape[:2], dtype=torch.bool,
-                                                                                 device=dev),
-                                            cont_v, torch.ones(f + 1, device=dev), cfg.nc_half,
-                                            cfg.target_smoothing)[0]
+        every_entry = torch.ones(vl.shape[:2], dtype=torch.bool, device=dev)
+        continuous_cols = torch.cat([cont, cont.new_ones(1)])  # the factors', then PDMS (continuous)
+        terms["vocab_factor"], _ = factor_loss(vocab_logits.float(), vl, every_entry, continuous_cols,
+                                               torch.ones(f + 1, device=dev), cfg.nc_half, cfg.target_smoothing)
 
     terms["total"] = sum(getattr(cfg, f"lambda_{k}") * terms[k] for k in LOSS_TERMS if k in terms)
     for i, name in enumerate(factors):

@@ -100,7 +100,7 @@ class TrainForward(nn.Module):
         i_exp = match_expert(targets.candidates, targets.expert, targets.candidate_valid, targets.is_negative,
                              cfg.loss.expert_match)
         out = m.score(enc, targets.candidates, targets.candidate_valid, future_frame=targets.future_frame,
-                      expert_index=i_exp)
+                      expert_index=i_exp, vocab_logits=logits)
         out.proposal_logits, out.vocab_label_logits = logits, label_logits
         return out, targets, i_exp
 
@@ -274,10 +274,11 @@ def check_run_config(run_dir: Path, cfg: TrainConfig) -> None:
     try:
         # read as a checkpoint's config is (from_dict): a key the file lacks was added after the run, and its default
         # is the behaviour the run was trained with
-        stored = to_dict(from_dict(TrainConfig, json.loads(stored_cfg.read_text())))
+        stored = from_dict(TrainConfig, json.loads(stored_cfg.read_text()))
     except ValueError as e:  # not JSON, or a key or value TrainConfig rejects (ConfigError)
         raise ArtifactError(f"{stored_cfg}: not a readable run configuration ({e})") from None
-    changes = config_changes(json.loads(json.dumps(stored)), json.loads(json.dumps(to_dict(cfg))))
+    as_json = [json.loads(json.dumps(to_dict(c))) for c in (stored, cfg)]  # tuples and lists compare alike
+    changes = config_changes(*as_json)
     if changes:
         more = f"; {len(changes) - 4} more" if len(changes) > 4 else ""
         raise ArtifactError(f"{stored_cfg}: the run was trained with another configuration ({'; '.join(changes[:4])}"

@@ -484,6 +484,11 @@ def test_scorer_prior_feeds_the_proposal_log_probability_to_the_utility_without_
         torch.testing.assert_close(lp, torch.gather(torch.log_softmax(prop.logits, -1), 1, prop.indices))
         alone = model.proposal.log_prob(enc.context, enc.ego, tt.candidates[:, :1])
         torch.testing.assert_close(alone, model.proposal.log_prob(enc.context, enc.ego, tt.candidates)[:, :1])
+        # the vocabulary logits of the same pass, when given, are reused instead of computed again
+        full = model.proposal.log_prob(enc.context, enc.ego, tt.candidates)
+        torch.testing.assert_close(model.proposal.log_prob(enc.context, enc.ego, tt.candidates, prop.logits), full)
+        torch.testing.assert_close(model.score(enc, tt.candidates, with_target=False, vocab_logits=prop.logits).scores,
+                                   model.score(enc, tt.candidates, with_target=False).scores)
     assert model.scorer.utility_head[0].in_features == cfg.d_model + len(cfg.factors) + 1
     # the utility head sees it: changing the prior input changes s_hat and nothing else
     with torch.no_grad():

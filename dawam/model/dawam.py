@@ -307,12 +307,13 @@ class DAWAM(nn.Module):
 
     def score(self, enc: SceneEncoding, candidates: torch.Tensor, candidate_valid: torch.Tensor | None = None, *,
               future_frame: torch.Tensor | None = None, expert_index: torch.Tensor | None = None,
-              with_target: bool = True) -> ModelOutput:
+              with_target: bool = True, vocab_logits: torch.Tensor | None = None) -> ModelOutput:
         """Predict futures and score candidates (B, N, T, 3) given one encoder pass.
 
         ``candidate_valid`` is accepted for API symmetry: candidates never interact, so padding needs no mask here;
         losses and :meth:`plan` mask invalid slots. ``future_frame`` (training) adds the target branch when
         ``with_target``; ``expert_index`` (B,) selects the candidate whose future is decoded into target space.
+        ``vocab_logits`` (B, V): the proposal module's logits of this pass, reused by ``scorer_prior``.
         """
         if candidates.ndim != 4 or candidates.shape[0] != enc.scene.shape[0]:
             raise ValueError(f"candidates: expected (B, N, T, 3) with B = {enc.scene.shape[0]}, got "
@@ -328,7 +329,8 @@ class DAWAM(nn.Module):
         log_prior = None
         if self.cfg.scorer_prior:  # an input, not a path for gradients: only imitation trains the proposal module
             with torch.no_grad():
-                log_prior = self.proposal.log_prob(enc.context, enc.ego, candidates.to(self.scene_pos.dtype))
+                log_prior = self.proposal.log_prob(enc.context, enc.ego, candidates.to(self.scene_pos.dtype),
+                                                   vocab_logits)
                 log_prior = log_prior / math.log(max(self.proposal.vocab_size, 2))
         _, factor_logits, scores, imitation = self.scorer(query, enc.context, fut, log_prior)
         target = self.target_features(future_frame, enc.frames) if train_target else None
@@ -342,10 +344,12 @@ class DAWAM(nn.Module):
                 with_target: bool = True, with_proposals: bool = True) -> ModelOutput:
         """Encode + score; also returns the vocabulary logits when the model has a vocabulary."""
         enc = self.encode(inp)
-        out = self.score(enc, candidates, candidate_valid, future_frame=future_frame, expert_index=expert_index,
-                         with_target=with_target)
+        logits = label_logits = None
         if with_proposals and self.proposal is not None:
-            out.proposal_logits, out.vocab_label_logits = self.proposal.forward_with_labels(enc.context, enc.ego)
+            logits, label_logits = self.proposal.forward_with_labels(enc.context, enc.ego)
+        out = self.score(enc, candidates, candidate_valid, future_frame=future_frame, expert_index=expert_index,
+                         with_target=with_target, vocab_logits=logits)
+        out.proposal_logits, out.vocab_label_logits = logits, label_logits
         return out
 
     @torch.no_grad()
@@ -353,15 +357,15 @@ class DAWAM(nn.Module):
              candidate_valid: torch.Tensor | None = None, k: int | None = None) -> PlanOutput:
         """Inference: (proposals ->) per-candidate futures and scores -> argmax s_hat over valid candidates."""
         enc = self.encode(inp)
-        prop_idx = None
-        prior = None
+        prop_idx = prior = vocab_logits = None
         if candidates is None:
             prop = self.propose(enc, k)
+            vocab_logits = prop.logits
             candidates, prop_idx = prop.candidates, prop.indices
             prior = torch.gather(torch.log_softmax(prop.logits.float(), -1), 1, prop_idx)
         if candidate_valid is not None and not bool(candidate_valid.any(dim=1).all()):
             raise ValueError("plan: every scene needs at least one valid candidate")
-        out = self.score(enc, candidates, candidate_valid, with_target=False)
+        out = self.score(enc, candidates, candidate_valid, with_target=False, vocab_logits=vocab_logits)
         scores = selection_scores(out.scores, prior, self.cfg.plan_prior_weight, candidate_valid)
         trajectory, best = _best(candidates, scores)
         return PlanOutput(trajectory=trajectory, index=best, candidates=candidates, scores=scores,

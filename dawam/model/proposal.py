@@ -51,15 +51,20 @@ class ProposalHead(nn.Module):
             q = blk(q, context)
         return self.norm(q)
 
-    def log_prob(self, context: torch.Tensor, ego: torch.Tensor, poses: torch.Tensor) -> torch.Tensor:
+    def log_prob(self, context: torch.Tensor, ego: torch.Tensor, poses: torch.Tensor,
+                 vocab_logits: torch.Tensor | None = None) -> torch.Tensor:
         """log p_proposal of any trajectories (B, N, T, 3) -> (B, N): each one's logit minus the log-sum-exp of the
         vocabulary's logits, so a vocabulary entry gets its log-softmax value and a trajectory off the vocabulary
-        (a hard negative) is measured against the same normaliser."""
-        feats = normalise_poses(torch.cat([self.vocabulary[None].expand(poses.shape[0], -1, -1, -1), poses], 1),
-                                self.x_scale_m, self.y_scale_m).flatten(-2)
+        (a hard negative) is measured against the same normaliser. ``vocab_logits`` (B, V): this scene's
+        vocabulary logits when :meth:`forward` already computed them (else they are computed here)."""
+        v = 0 if vocab_logits is not None else self.vocab_size
+        if v:
+            poses = torch.cat([self.vocabulary[None].expand(poses.shape[0], -1, -1, -1), poses], 1)
+        feats = normalise_poses(poses, self.x_scale_m, self.y_scale_m).flatten(-2)
         logits = self.logit(self._features(self.embed(feats) + ego[:, None], context)).squeeze(-1).float()
-        v = self.vocab_size
-        return logits[:, v:] - torch.logsumexp(logits[:, :v], dim=-1, keepdim=True)
+        if vocab_logits is None:
+            vocab_logits = logits[:, :v]
+        return logits[:, v:] - torch.logsumexp(vocab_logits.float(), dim=-1, keepdim=True)
 
     def top_k(self, logits: torch.Tensor, k: int) -> tuple[torch.Tensor, torch.Tensor]:
         """logits (B, V) -> indices (B, k) (best first) and candidate poses (B, k, T, 3)."""

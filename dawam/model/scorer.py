@@ -66,8 +66,8 @@ class TrajectoryScorer(nn.Module):
         self.imitation_head = nn.Linear(d, 1) if imitation else None
         self.takes_log_prior = prior
         self.utility_head = mlp([d + num_factors + int(imitation) + int(prior), d, 1])
-        self.pdm_prior = utility == "pdm_residual"
-        if self.pdm_prior:
+        self.pdm_residual = utility == "pdm_residual"
+        if self.pdm_residual:
             self.register_buffer("multiplier_index", torch.tensor([factors.index(f) for f in PDMS_V1_MULTIPLIERS]),
                                  persistent=False)
             self.register_buffer("weighted_index", torch.tensor([factors.index(f) for f in PDMS_V1_WEIGHTS]),
@@ -104,7 +104,7 @@ class TrajectoryScorer(nn.Module):
         if log_prior is not None:
             feats.append(log_prior.to(h.dtype)[..., None])
         utility = self.utility_head(torch.cat(feats, dim=-1)).squeeze(-1)
-        if self.pdm_prior:
+        if self.pdm_residual:
             pdm = (probs[..., self.multiplier_index].prod(-1)
                    * (probs[..., self.weighted_index] * self.factor_weights).sum(-1))
             # clamped so a confident veto stays a finite logit (about -9.2) the residual can still outweigh
